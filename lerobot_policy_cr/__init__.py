@@ -1,0 +1,18 @@
+"""Continuous Reasoning for Vision-Language-Action as a LeRobot policy plugin (`--policy.type=cr`).
+
+Importing the package registers the `cr` config and CR's processor steps; LeRobot's
+`register_third_party_plugins` does that for lerobot-train and lerobot-eval.
+"""
+
+from .configuration_cr import CRConfig
+from .processor_cr import make_cr_pre_post_processors
+
+__all__ = ["CRConfig", "CRPolicy", "make_cr_pre_post_processors"]
+
+
+def __getattr__(name):
+    if name == "CRPolicy":  # the model code loads lazily, as LeRobot's own policies do
+        from .modeling_cr import CRPolicy
+
+        return CRPolicy
+    raise AttributeError(name)

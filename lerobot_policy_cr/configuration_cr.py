@@ -1,0 +1,138 @@
+"""`CRConfig`: π0.5's configuration plus what Continuous Reasoning adds.
+
+Every π0.5 field keeps its name and meaning (this class subclasses `PI05Config`); the
+defaults below that differ from π0.5 are the paper's "Default H16 training configuration".
+"""
+
+from dataclasses import dataclass
+
+from lerobot.configs import PreTrainedConfig
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from .backbone import GEMMA_VARIANTS, TINY_VARIANT, TINY_VOCAB_SIZE
+from .tiny_tokenizer import PACKAGED_TOKENIZER
+
+PALIGEMMA_VOCAB_SIZE = 257152
+PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
+
+
+@PreTrainedConfig.register_subclass("cr")
+@dataclass
+class CRConfig(PI05Config):
+    # Action horizon H and chunk length C (K = H / C chunks), paper table "Default H16".
+    chunk_size: int = 16
+    n_action_steps: int = 16
+    action_chunk_len: int = 4
+
+    # Continuous thoughts: N_tau slots, each coded into a d_z-dimensional Gaussian latent.
+    num_thought_slots: int = 2
+    latent_dim: int = 128
+
+    # L = L_fm + wae_rec_weight * ||tau - tau_hat||^2 + wae_mmd_weight * MMD + verify_weight * L_verify.
+    # The paper leaves the WAE weights open. Both are 1.0: the reconstruction term is a
+    # per-element mean (like L_fm), so it sits on L_fm's scale; the MMD term is the unbiased
+    # estimator summed over the IMQ scales below, which is O(1e-2) for codes near N(0, I)
+    # and O(1) for collapsed or shifted codes, so a weight of 1 only bites when the codes
+    # leave the prior (WAE's lambda=10 was for 8-D MNIST codes with summed pixel errors).
+    wae_rec_weight: float = 1.0
+    wae_mmd_weight: float = 1.0
+    # IMQ kernel k(x, y) = C / (C + ||x - y||^2) summed over C = s * 2 * d_z for each s (WAE paper).
+    imq_scales: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+    verify_weight: float = 0.1
+    ema_decay: float = 0.994
+    # Active slots grow over [start, end): see `active_thought_slots`.
+    thought_curriculum_steps: tuple[int, int] = (0, 2000)
+
+    # Ablations (paper, appendix "Ablation definitions"); all on is the full model.
+    use_gaussian_latent: bool = True
+    use_chunk_causal_mask: bool = True
+    use_thoughts: bool = True
+    use_self_verification: bool = True
+
+    # None: PaliGemma's tokenizer and vocabulary, or the packaged tiny tokenizer for gemma_tiny.
+    tokenizer_name: str | None = None
+    vocab_size: int | None = None
+
+    def __post_init__(self):
+        PreTrainedConfig.__post_init__(self)  # PI05Config's own check rejects the tiny variant.
+        for name in ("paligemma_variant", "action_expert_variant"):
+            if getattr(self, name) not in GEMMA_VARIANTS:
+                raise ValueError(
+                    f"policy.{name}={getattr(self, name)!r} is unknown: choose one of {sorted(GEMMA_VARIANTS)}"
+                )
+        if self.dtype not in ("bfloat16", "float32"):
+            raise ValueError(f"policy.dtype={self.dtype!r}: choose 'bfloat16' or 'float32'")
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(
+                f"policy.n_action_steps={self.n_action_steps} exceeds policy.chunk_size={self.chunk_size}: "
+                "a horizon cannot serve more actions than it predicts"
+            )
+        if self.action_chunk_len < 1 or self.chunk_size % self.action_chunk_len != 0:
+            raise ValueError(
+                f"policy.chunk_size={self.chunk_size} (H) is not divisible by policy.action_chunk_len="
+                f"{self.action_chunk_len} (C): H = K * C needs a whole number K of chunks"
+            )
+        if self.num_thought_slots < 1:
+            raise ValueError(
+                f"policy.num_thought_slots={self.num_thought_slots}: use >= 1, or policy.use_thoughts=false "
+                "for the action-only model"
+            )
+        if self.latent_dim < 1:
+            raise ValueError(f"policy.latent_dim={self.latent_dim} must be >= 1")
+        if not 0.0 <= self.ema_decay <= 1.0:
+            raise ValueError(f"policy.ema_decay={self.ema_decay} must lie in [0, 1]")
+        start, end = self.thought_curriculum_steps
+        if not 0 <= start <= end:
+            raise ValueError(
+                f"policy.thought_curriculum_steps={self.thought_curriculum_steps} must be (start, end) "
+                "with 0 <= start <= end"
+            )
+        tiny = self.paligemma_variant == TINY_VARIANT
+        if self.tokenizer_name is None:
+            self.tokenizer_name = PACKAGED_TOKENIZER if tiny else PALIGEMMA_TOKENIZER
+        if self.vocab_size is None:
+            self.vocab_size = TINY_VOCAB_SIZE if tiny else PALIGEMMA_VOCAB_SIZE
+
+    @property
+    def num_action_chunks(self) -> int:
+        """K = H / C."""
+        return self.chunk_size // self.action_chunk_len
+
+    @property
+    def wae_enabled(self) -> bool:
+        """The Gaussian latent needs thoughts to code: use_thoughts=false removes it too."""
+        return self.use_thoughts and self.use_gaussian_latent
+
+    @property
+    def verification_enabled(self) -> bool:
+        """The teacher consumes the student's thoughts: use_thoughts=false removes it too."""
+        return self.use_thoughts and self.use_self_verification
+
+    def active_thought_slots(self, step: int) -> int:
+        """Thought curriculum: how many of the N_tau slots are used at training step `step`.
+
+        With (start, end) = `thought_curriculum_steps` and N = `num_thought_slots`:
+        0 slots before `start` (action-only warm-up); over [start, end) the window is cut into
+        N equal stages and stage j (0-based) uses j + 1 slots; N slots from `end` on.
+        The paper's (0, 2000) with N = 2 gives 1 slot for steps 0-999 and 2 from step 1000.
+        start == end switches the curriculum off (N slots from `end`).
+        """
+        if not self.use_thoughts:
+            return 0
+        start, end = self.thought_curriculum_steps
+        if step >= end:
+            return self.num_thought_slots
+        if step < start:
+            return 0
+        return min(self.num_thought_slots, 1 + (step - start) * self.num_thought_slots // (end - start))
+
+    def validate_features(self) -> None:
+        super().validate_features()
+        for key, limit, name in ((ACTION, self.max_action_dim, "max_action_dim"), (OBS_STATE, self.max_state_dim, "max_state_dim")):
+            features = self.output_features if key == ACTION else self.input_features
+            dim = features[key].shape[0]
+            if dim > limit:
+                raise ValueError(
+                    f"'{key}' has {dim} dims but policy.{name}={limit}: pass --policy.{name}={dim} or more"
+                )

@@ -1,0 +1,91 @@
+"""The four terms of the CR objective (paper, "Overall objective"):
+
+    L = L_fm + lambda_rec ||tau - tau_hat^S||^2 + lambda_mmd MMD_IMQ(z, N(0, I)) + lambda_verify L_verify
+
+Each per-sample function returns a (B,) tensor so that `forward(reduction="none")` can weight
+samples; MMD is a batch-level discrepancy and returns a scalar.
+"""
+
+import torch
+import torch.distributed as dist
+from torch import Tensor
+
+
+def masked_velocity_loss(v: Tensor, u: Tensor, valid: Tensor) -> Tensor:
+    """Flow-matching regression, used for both L_fm (student v_theta) and L_verify (teacher v_bar).
+
+        L(b) = sum_{h, d} valid[b, h] (v[b, h, d] - u[b, h, d])^2 / (max(1, sum_h valid[b, h]) * D)
+
+    v, u: (B, H, D) predicted and target field u_t = eps - a, over the dataset's D action dims;
+    valid: (B, H) bool, False for padded steps (`action_is_pad`), which add nothing.
+    Returns (B,).
+    """
+    squared = (v - u).pow(2).mean(dim=-1) * valid
+    return squared.sum(dim=1) / valid.sum(dim=1).clamp(min=1)
+
+
+def reconstruction_loss(tau: Tensor, tau_hat: Tensor) -> Tensor:
+    """WAE reconstruction ||tau - tau_hat^S||^2 as a per-element mean.
+
+    tau, tau_hat: (B, N, D) raw thoughts and their decoded interface p_psi(q_phi(tau)).
+    Returns (B,).
+    """
+    return (tau - tau_hat).pow(2).mean(dim=(1, 2))
+
+
+def imq_kernel(x: Tensor, y: Tensor, scales: tuple[float, ...]) -> Tensor:
+    """k(x_i, y_j) = sum_s C_s / (C_s + ||x_i - y_j||^2), C_s = s * 2 * d_z (prior variance 1).
+
+    x: (n, d_z), y: (m, d_z). Returns (n, m).
+    """
+    squared_distance = (x.pow(2).sum(-1)[:, None] + y.pow(2).sum(-1)[None, :] - 2.0 * x @ y.T).clamp(min=0)
+    base = 2.0 * x.shape[-1]
+    return sum(base * s / (base * s + squared_distance) for s in scales)
+
+
+def imq_mmd(z: Tensor, prior: Tensor, scales: tuple[float, ...]) -> Tensor:
+    """Unbiased MMD^2 between codes z and prior samples p with the IMQ kernel (WAE, Alg. 2):
+
+        MMD = sum_{i != j} k(z_i, z_j) / (n (n - 1)) + sum_{i != j} k(p_i, p_j) / (n (n - 1))
+              - 2 sum_{i, j} k(z_i, p_j) / n^2
+
+    z, prior: (n, d_z) with n >= 2. Returns a scalar; its expectation is 0 iff z ~ N(0, I).
+    """
+    n = z.shape[0]
+    if n < 2 or prior.shape[0] != n:
+        raise ValueError(f"imq_mmd needs n >= 2 codes and as many prior samples, got {n} and {prior.shape[0]}")
+    off_diagonal = ~torch.eye(n, dtype=torch.bool, device=z.device)
+    k_zz = imq_kernel(z, z, scales)[off_diagonal].sum() / (n * (n - 1))
+    k_pp = imq_kernel(prior, prior, scales)[off_diagonal].sum() / (n * (n - 1))
+    k_zp = imq_kernel(z, prior, scales).sum() / (n * n)
+    return k_zz + k_pp - 2.0 * k_zp
+
+
+def gather_from_all_ranks(x: Tensor) -> Tensor:
+    """Concatenate x (n_r, ...) of every rank along dim 0, keeping autograd (identity when not distributed).
+
+    Ranks may hold different n_r (a short last batch): they are padded to the largest for the
+    collective and trimmed after. The backward sums each rank's gradient into its own rows, so
+    with DDP's gradient averaging every rank receives d(global loss)/d(its codes).
+    """
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return x
+    from torch.distributed.nn.functional import all_gather
+
+    sizes = [torch.zeros((), dtype=torch.long, device=x.device) for _ in range(dist.get_world_size())]
+    dist.all_gather(sizes, torch.tensor(x.shape[0], device=x.device))
+    largest = int(max(sizes))
+    padded = torch.cat([x, x.new_zeros(largest - x.shape[0], *x.shape[1:])])
+    gathered = all_gather(padded)
+    return torch.cat([part[: int(n)] for part, n in zip(gathered, sizes, strict=True)])
+
+
+def global_imq_mmd(z: Tensor, scales: tuple[float, ...]) -> Tensor:
+    """IMQ-MMD of z (n, d_z) to N(0, I) on one global batch (paper, "Distributed WAE-MMD").
+
+    Each rank draws as many prior samples as it has codes; codes and samples of all ranks
+    are gathered before the kernel sums, so the loss is that of the concatenated batch.
+    Returns a scalar, the same on every rank.
+    """
+    prior = torch.randn_like(z)
+    return imq_mmd(gather_from_all_ranks(z), gather_from_all_ranks(prior), scales)

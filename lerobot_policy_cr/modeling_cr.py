@@ -1,0 +1,458 @@
+"""Continuous Reasoning (CR) on π0.5: `CRModel` (the network) and `CRPolicy` (the LeRobot policy).
+
+One training step (paper, section "Continuous Reasoning"):
+1. the VLM encodes the prefix (images, language with the discretised state) into a KV cache;
+2. each thought slot i reads the cache with its learned query, giving the raw thought tau_i;
+   its code z_i = q_phi(tau_i) is decoded to tau_hat_i = p_psi(z_i), which is written at slot
+   i and committed to the cache, so slot i + 1 attends to slots <= i (`CRModel.think`);
+3. the action expert predicts the flow-matching field over the cache with the chunk-causal
+   mask (`CRModel.velocity`);
+4. the EMA teacher encodes the same prefix with its own weights, decodes the student's codes
+   z with its own decoder and predicts the field for the same x_t, t (`CRPolicy.forward`).
+The losses live in `losses.py`, the thought modules in `thoughts.py`.
+"""
+
+import copy
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from huggingface_hub import hf_hub_download, save_torch_state_dict
+from huggingface_hub.errors import EntryNotFoundError
+from lerobot.policies.common.flow_matching import euler_integrate
+from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from safetensors.torch import load_file
+from torch import Tensor, nn
+
+from .backbone import CRPaliGemmaWithExpert, gemma_config
+from .configuration_cr import CRConfig
+from .losses import global_imq_mmd, masked_velocity_loss, reconstruction_loss
+from .thoughts import ThoughtInterface
+
+STUDENT_FILE = "model.safetensors"
+TEACHER_FILE = "teacher.safetensors"
+# Keys a π0.5 checkpoint cannot have: the thought interface and the curriculum's step counter.
+CR_ONLY_KEYS = ("model.thoughts.", "training_step")
+
+
+def action_block_starts(horizon: int, chunk_len: int, chunk_causal: bool) -> Tensor:
+    """Suffix `att_masks` for `make_att_2d_masks`: 1 where a new attention block starts.
+
+    Chunk-causal (paper, "Flow-matching action prediction"): a block per chunk of C steps,
+    so chunk k attends to chunks <= k and bidirectionally inside itself: [1, 0, .., 0, 1, 0, ..].
+    Without it (ablation): one block over the whole horizon, as π0.5: [1, 0, 0, ...].
+    """
+    starts = torch.zeros(horizon, dtype=torch.long)
+    starts[:: chunk_len if chunk_causal else horizon] = 1
+    return starts
+
+
+def suffix_attention_mask(context_pad: Tensor, suffix_pad: Tensor, suffix_att: Tensor) -> Tensor:
+    """(B, H, L + H) bool: action token h may see every valid context entry and the suffix
+    tokens allowed by the block structure of `suffix_att`. The context (prefix and committed
+    thoughts, `context_pad` (B, L)) never sees the actions: it is already in the cache."""
+    horizon = suffix_pad.shape[1]
+    to_context = context_pad[:, None, :].expand(-1, horizon, -1)
+    return torch.cat([to_context, make_att_2d_masks(suffix_pad, suffix_att)], dim=2)
+
+
+@dataclass
+class Context:
+    """What the action expert attends to: the VLM's KV cache and which of its entries are valid.
+
+    `pad` (B, L) grows by one True column per committed thought; the next position id of a
+    sample is its number of valid entries.
+    """
+
+    cache: object
+    pad: Tensor
+
+    @property
+    def next_position(self) -> Tensor:
+        return self.pad.sum(dim=1, keepdim=True)
+
+
+@dataclass
+class Thoughts:
+    """tau (B, N, D) raw thoughts, code (B, N, d_z) shared codes z (tau without the Gaussian
+    latent), tau_hat (B, N, D) the interface committed to the cache."""
+
+    tau: Tensor
+    code: Tensor
+    tau_hat: Tensor
+
+
+class CRModel(PI05Pytorch):
+    """π0.5's network with thought slots and a chunk-causal action expert.
+
+    Inherits π0.5's prefix and suffix embedding, noise and time sampling and gradient
+    checkpointing switches; builds its backbone with `CRPaliGemmaWithExpert` so any size works.
+    """
+
+    def __init__(self, config: CRConfig, rtc_processor=None):
+        nn.Module.__init__(self)  # PI05Pytorch.__init__ only knows the π0.5 sizes
+        self.config = config
+        self.rtc_processor = rtc_processor
+        if config.image_resolution[0] != config.image_resolution[1]:
+            raise ValueError(f"policy.image_resolution={config.image_resolution} must be square for PaliGemma")
+        self.paligemma_with_expert = CRPaliGemmaWithExpert(
+            config.paligemma_variant,
+            config.action_expert_variant,
+            vocab_size=config.vocab_size,
+            image_size=config.image_resolution[0],
+            precision=config.dtype,
+            freeze_vision_encoder=config.freeze_vision_encoder,
+            train_expert_only=config.train_expert_only,
+        )
+        width = gemma_config(config.action_expert_variant).width
+        self.action_in_proj = nn.Linear(config.max_action_dim, width)
+        self.action_out_proj = nn.Linear(width, config.max_action_dim)
+        self.time_mlp_in = nn.Linear(width, width)
+        self.time_mlp_out = nn.Linear(width, width)
+        self.gradient_checkpointing_enabled = False
+        self.thoughts = None
+        if config.use_thoughts:
+            self.thoughts = ThoughtInterface(
+                config.num_thought_slots,
+                gemma_config(config.paligemma_variant).width,
+                config.latent_dim,
+                gaussian_latent=config.use_gaussian_latent,
+            )
+        self.register_buffer(
+            "_suffix_block_starts",
+            action_block_starts(config.chunk_size, config.action_chunk_len, config.use_chunk_causal_mask),
+            persistent=False,
+        )
+        if config.compile_model:
+            torch.set_float32_matmul_precision("high")
+            self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
+
+    @property
+    def vlm_dtype(self) -> torch.dtype:
+        return self.paligemma_with_expert.paligemma.model.language_model.layers[0].self_attn.q_proj.weight.dtype
+
+    def embed_suffix(self, noisy_actions, timestep):
+        """π0.5's suffix embedding with the chunk-causal block structure."""
+        embs, pad_masks, _, adarms_cond = super().embed_suffix(noisy_actions, timestep)
+        att_masks = self._suffix_block_starts[None, :].expand(embs.shape[0], -1)
+        return embs, pad_masks, att_masks, adarms_cond
+
+    def _vlm_pass(self, embeds: Tensor, mask_2d: Tensor, position_ids: Tensor, cache) -> tuple[Tensor, object]:
+        (hidden, _), cache = self.paligemma_with_expert.forward(
+            attention_mask=prepare_attention_masks_4d(mask_2d),
+            position_ids=position_ids,
+            past_key_values=cache,
+            inputs_embeds=[embeds, None],
+            use_cache=True,
+        )
+        return hidden, cache
+
+    def encode_prefix(self, images, img_masks, tokens, masks) -> Context:
+        """Images and language through the VLM once; the prefix is bidirectional and never sees thoughts."""
+        embs, pad, att = self.embed_prefix(images, img_masks, tokens, masks)
+        _, cache = self._vlm_pass(embs, make_att_2d_masks(pad, att), torch.cumsum(pad, dim=1) - 1, None)
+        return Context(cache=cache, pad=pad)
+
+    def _slot_pass(self, context: Context, embed: Tensor, commit: bool) -> Tensor:
+        """One token (B, 1, D) at the next slot, attending to the whole context and itself.
+
+        commit=True keeps its keys/values in the cache (a written thought); commit=False
+        crops them off again (a read by a slot query). Returns the final hidden state (B, 1, D).
+        """
+        length = context.cache.get_seq_length()
+        valid = torch.ones_like(context.pad[:, :1])
+        mask = torch.cat([context.pad, valid], dim=1)[:, None, :]
+        hidden, _ = self._vlm_pass(embed.to(self.vlm_dtype), mask, context.next_position, context.cache)
+        if commit:
+            context.pad = torch.cat([context.pad, valid], dim=1)
+        else:
+            context.cache.crop(length)
+        return hidden
+
+    def think(self, context: Context, num_slots: int) -> Thoughts | None:
+        """Sequential thoughts (paper, "Instantiating continuous reasoning as structured thoughts").
+
+        For i = 1..num_slots: tau_i = VLM(query_i | prefix, tau_hat_<i), z_i = q_phi(tau_i),
+        tau_hat_i = p_psi(z_i), then tau_hat_i is committed at slot i. Runs with gradients in
+        training (no teacher forcing). Returns None when no slot is active.
+        """
+        if num_slots == 0:
+            return None
+        batch = context.pad.shape[0]
+        taus, codes, tau_hats = [], [], []
+        for i in range(num_slots):
+            query = self.thoughts.slot_queries[i].expand(batch, 1, -1)
+            tau = self._slot_pass(context, query, commit=False).float()
+            code = self.thoughts.encode(tau)
+            tau_hat = self.thoughts.decode(code)
+            self._slot_pass(context, tau_hat, commit=True)
+            taus.append(tau), codes.append(code), tau_hats.append(tau_hat)
+        return Thoughts(tau=torch.cat(taus, 1), code=torch.cat(codes, 1), tau_hat=torch.cat(tau_hats, 1))
+
+    def commit_codes(self, context: Context, codes: Tensor) -> None:
+        """Decode given codes (B, N, d_z) with this model's decoder and commit them in order:
+        how the teacher consumes the student's z (tau_hat^ema = p_psi_bar(z))."""
+        for i in range(codes.shape[1]):
+            self._slot_pass(context, self.thoughts.decode(codes[:, i : i + 1]), commit=True)
+
+    def velocity(self, context: Context, x_t: Tensor, time: Tensor) -> Tensor:
+        """v(o, x, x_t, t; tau_hat): the action expert over the cached context, (B, H, max_action_dim)."""
+        suffix_embs, suffix_pad, suffix_att, adarms_cond = self.embed_suffix(x_t, time)
+        mask = suffix_attention_mask(context.pad, suffix_pad, suffix_att)
+        position_ids = context.next_position + torch.cumsum(suffix_pad, dim=1) - 1
+        length = context.cache.get_seq_length()
+        (_, suffix_out), _ = self.paligemma_with_expert.forward(
+            attention_mask=prepare_attention_masks_4d(mask),
+            position_ids=position_ids,
+            past_key_values=context.cache,
+            inputs_embeds=[None, suffix_embs],
+            use_cache=False,
+            adarms_cond=[None, adarms_cond],
+        )
+        context.cache.crop(length)  # the expert appends its tokens to the cache it reads
+        return self.action_out_proj(suffix_out[:, -self.config.chunk_size :].float())
+
+    @torch.no_grad()
+    def sample_actions(
+        self, images, img_masks, tokens, masks, noise=None, num_steps=None, num_slots=0, **rtc_kwargs
+    ) -> tuple[Tensor, Thoughts | None]:
+        """Thoughts once per horizon, then `num_steps` Euler steps of all K chunks over the cache.
+
+        Returns the actions (B, H, max_action_dim) from t=1 (noise) to t=0, and the thoughts.
+        """
+        if noise is None:
+            shape = (tokens.shape[0], self.config.chunk_size, self.config.max_action_dim)
+            noise = self.sample_noise(shape, tokens.device)
+        context = self.encode_prefix(images, img_masks, tokens, masks)
+        thoughts = self.think(context, num_slots)
+        actions = euler_integrate(
+            lambda x_t, time: self.velocity(context, x_t, time),
+            noise,
+            num_steps or self.config.num_inference_steps,
+            rtc_processor=self.rtc_processor,
+            rtc_enabled=self._rtc_enabled(),
+            **rtc_kwargs,
+        )
+        return actions, thoughts
+
+
+class CRPolicy(PI05Policy):
+    """The `cr` policy: a student `CRModel` (`model`), its EMA teacher (`teacher`, training only)
+    and the curriculum's step counter (`training_step`, advanced by `update()`).
+
+    Inherits π0.5's image preprocessing, action padding, RTC set-up, `select_action` queue and
+    `reset`. Checkpoints hold the student in model.safetensors and the teacher in
+    teacher.safetensors; inference needs only the former.
+    """
+
+    config_class = CRConfig
+    name = "cr"
+
+    def __init__(self, config: CRConfig, **kwargs):
+        PreTrainedPolicy.__init__(self, config)
+        config.validate_features()
+        self.config = config
+        self.init_rtc_processor()
+        self.model = CRModel(config, rtc_processor=self.rtc_processor)
+        self.register_buffer("training_step", torch.zeros((), dtype=torch.long))
+        self.teacher = None
+        if config.verification_enabled:
+            self.teacher = copy.deepcopy(self.model).requires_grad_(False)
+            self.teacher.rtc_processor = None
+        if config.gradient_checkpointing:
+            self.model.gradient_checkpointing_enable()
+        if not config.use_thoughts:
+            logging.info("CR: use_thoughts=false, an action-only chunked π0.5 (no WAE, no teacher).")
+        self.latest_latent_codes: Tensor | None = None
+        self.to(config.device)
+        self.reset()
+
+    # ------------------------------------------------------------------ training
+    def get_optim_params(self):
+        return self.model.parameters()
+
+    @property
+    def active_thought_slots(self) -> int:
+        return self.config.active_thought_slots(int(self.training_step))
+
+    @torch.no_grad()
+    def update(self) -> None:
+        """After each optimizer step: advance the curriculum and the EMA teacher,
+        theta_bar <- gamma theta_bar + (1 - gamma) theta, as one fused lerp."""
+        self.training_step += 1
+        if self.teacher is not None:
+            teacher, student = list(self.teacher.parameters()), list(self.model.parameters())
+            torch._foreach_lerp_(teacher, student, 1.0 - self.config.ema_decay)
+
+    def _language(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        if OBS_LANGUAGE_TOKENS not in batch:
+            raise ValueError(
+                f"The batch has no '{OBS_LANGUAGE_TOKENS}': run it through the CR preprocessor "
+                "(make_cr_pre_post_processors), which tokenises the task string."
+            )
+        tokens = batch[OBS_LANGUAGE_TOKENS]
+        if int(tokens.max()) >= self.config.vocab_size:
+            raise ValueError(
+                f"Token id {int(tokens.max())} is outside the model's vocabulary (policy.vocab_size="
+                f"{self.config.vocab_size}) of tokenizer {self.config.tokenizer_name!r}: pass "
+                "--policy.vocab_size=<the tokenizer's vocabulary size> or a matching --policy.tokenizer_name"
+            )
+        return tokens, batch[OBS_LANGUAGE_ATTENTION_MASK]
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """L = L_fm + lambda_rec L_rec + lambda_mmd MMD + lambda_verify L_verify (per sample for "none")."""
+        images, img_masks = self._preprocess_images(batch)
+        tokens, masks = self._language(batch)
+        actions = self.prepare_action(batch)
+        noise = self.model.sample_noise(actions.shape, actions.device)
+        time = self.model.sample_time(actions.shape[0], actions.device)
+        t = time[:, None, None]
+        x_t = t * noise + (1 - t) * actions
+        u_t = noise - actions
+        action_dim = self.config.output_features[ACTION].shape[0]
+        valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(actions[..., 0], dtype=torch.bool)
+
+        num_slots = self.active_thought_slots
+        context = self.model.encode_prefix(images, img_masks, tokens, masks)
+        thoughts = self.model.think(context, num_slots)
+        velocity = self.model.velocity(context, x_t, time)
+        losses = {"fm": masked_velocity_loss(velocity[..., :action_dim], u_t[..., :action_dim], valid)}
+        zero = torch.zeros_like(losses["fm"])
+        weights = {"fm": 1.0}
+
+        if self.config.wae_enabled:
+            weights |= {"wae_rec": self.config.wae_rec_weight, "mmd": self.config.wae_mmd_weight}
+            if thoughts is None:
+                losses |= {"wae_rec": zero, "mmd": zero}
+            else:
+                losses["wae_rec"] = reconstruction_loss(thoughts.tau, thoughts.tau_hat)
+                mmd = global_imq_mmd(thoughts.code.flatten(0, 1), self.config.imq_scales)
+                losses["mmd"] = mmd.expand_as(zero)
+
+        if self.teacher is not None:
+            weights["verify"] = self.config.verify_weight
+            if thoughts is None:
+                losses["verify"] = zero
+            else:
+                with torch.no_grad():  # the prefix never attends to thoughts: no gradient to z there
+                    teacher_context = self.teacher.encode_prefix(images, img_masks, tokens, masks)
+                self.teacher.commit_codes(teacher_context, thoughts.code)
+                teacher_velocity = self.teacher.velocity(teacher_context, x_t, time)
+                losses["verify"] = masked_velocity_loss(
+                    teacher_velocity[..., :action_dim], u_t[..., :action_dim], valid
+                )
+
+        per_sample = sum(weights[name] * loss for name, loss in losses.items())
+        info = {name: loss.mean().item() for name, loss in losses.items()}
+        if self.config.use_thoughts:
+            info["active_slots"] = float(num_slots)
+        if thoughts is not None and self.config.use_gaussian_latent:
+            info |= {"z_mean": thoughts.code.mean().item(), "z_std": thoughts.code.std().item()}
+        loss = per_sample if reduction == "none" else per_sample.mean()
+        info["loss"] = per_sample.mean().item()
+        return loss, info
+
+    # ----------------------------------------------------------------- inference
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """(B, H, action_dim) actions; `noise` (B, H, max_action_dim) may be given, and the RTC
+        arguments `inference_delay`, `prev_chunk_left_over`, `execution_horizon`."""
+        self.eval()
+        images, img_masks = self._preprocess_images(batch)
+        tokens, masks = self._language(batch)
+        actions, thoughts = self.model.sample_actions(
+            images, img_masks, tokens, masks, num_slots=self.active_thought_slots, **kwargs
+        )
+        self.latest_latent_codes = None if thoughts is None else thoughts.code.detach()
+        return actions[:, :, : self.config.output_features[ACTION].shape[0]]
+
+    # ------------------------------------------------------------ save and load
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        self.config._save_pretrained(save_directory)
+        state_dict = state_dict if state_dict is not None else self.state_dict()
+        student = {k: v for k, v in state_dict.items() if not k.startswith("teacher.")}
+        teacher = {k[len("teacher.") :]: v for k, v in state_dict.items() if k.startswith("teacher.")}
+        save_torch_state_dict(student, save_directory, filename_pattern="model{suffix}.safetensors", max_shard_size="1000GB")
+        if teacher:
+            save_torch_state_dict(teacher, save_directory, filename_pattern="teacher{suffix}.safetensors", max_shard_size="1000GB")
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: CRConfig | None = None, **kwargs) -> "CRPolicy":
+        """Load a CR checkpoint, or warm-start from a π0.5 checkpoint (`lerobot/pi05_base` or a dir).
+
+        Strict: from a CR checkpoint nothing may be missing; from π0.5 only the CR-only modules
+        (`CR_ONLY_KEYS`), which are listed in the log. Any unexpected key is an error. The
+        teacher comes from teacher.safetensors when present, else it starts as the student.
+        """
+        hub_kwargs = {k: kwargs.pop(k) for k in ("revision", "cache_dir", "token", "force_download", "local_files_only") if k in kwargs}
+        for unused in ("strict", "proxies", "resume_download"):
+            kwargs.pop(unused, None)
+        if config is None:
+            config = CRConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
+        policy = cls(config, **kwargs)
+        student_file = _checkpoint_file(pretrained_name_or_path, STUDENT_FILE, hub_kwargs, required=True)
+        state = load_file(student_file)
+        state = policy._fix_pytorch_state_dict_keys(state, config)  # π0.5's key fixes
+        state = {k if k.startswith(("model.", "training_step")) else f"model.{k}": v for k, v in state.items()}
+        from_pi05 = not any(k.startswith(CR_ONLY_KEYS) for k in state)
+        missing = load_state_dict_strictly(policy, state, allowed_missing=CR_ONLY_KEYS if from_pi05 else (), exclude=("teacher.",))
+        if missing:
+            logging.info("Warm start from π0.5 %s: new CR modules %s", pretrained_name_or_path, sorted(missing))
+        if policy.teacher is not None:
+            teacher_file = _checkpoint_file(pretrained_name_or_path, TEACHER_FILE, hub_kwargs, required=False)
+            if teacher_file is None:
+                policy.teacher.load_state_dict(policy.model.state_dict())
+            else:
+                load_state_dict_strictly(policy.teacher, load_file(teacher_file))
+        policy.to(config.device)
+        policy.eval()
+        return policy
+
+
+def _checkpoint_file(name_or_path, filename: str, hub_kwargs: dict, required: bool) -> str | None:
+    if os.path.isdir(name_or_path):
+        path = os.path.join(name_or_path, filename)
+        if os.path.isfile(path):
+            return path
+        if required:
+            raise FileNotFoundError(f"{filename} not found in the checkpoint directory {name_or_path}")
+        return None
+    try:
+        return hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs)
+    except EntryNotFoundError:
+        if required:
+            raise
+        return None
+    except Exception as error:  # offline, unknown repo, gated
+        if not required:
+            return None
+        raise FileNotFoundError(
+            f"Could not get {filename} of {name_or_path!r} from the Hugging Face Hub ({type(error).__name__}). "
+            "Offline, pass a local directory that holds it: --policy.pretrained_path=<dir> "
+            "(or --policy.path=<dir> for lerobot-eval)."
+        ) from error
+
+
+def load_state_dict_strictly(
+    module: nn.Module, state: dict[str, Tensor], allowed_missing: tuple[str, ...] = (), exclude: tuple[str, ...] = ()
+) -> list[str]:
+    """`load_state_dict` that fails on any unexpected key and on missing keys outside
+    `allowed_missing` (prefixes). Keys under `exclude` are not expected; a key whose tensor is
+    tied to a loaded key (safetensors stores shared tensors once) counts as loaded.
+    Returns the allowed missing keys."""
+    expected = {k: v for k, v in module.state_dict(keep_vars=True).items() if not k.startswith(exclude)}
+    unexpected = sorted(set(state) - set(expected))
+    if unexpected:
+        raise KeyError(f"Unexpected keys in the checkpoint (architecture or config mismatch): {unexpected[:20]}")
+    loaded_tensors = {id(expected[k]) for k in state}
+    missing = sorted(k for k in expected if k not in state and id(expected[k]) not in loaded_tensors)
+    not_allowed = [k for k in missing if not k.startswith(allowed_missing)]
+    if not_allowed:
+        raise KeyError(f"Keys missing from the checkpoint: {not_allowed[:20]} ({len(not_allowed)} in all)")
+    module.load_state_dict(state, strict=False)
+    return missing

@@ -1,0 +1,95 @@
+"""CR's processors: π0.5's pipeline with the tokenizer taken from `policy.tokenizer_name`.
+
+raw -> rename -> batch dim -> relative actions -> QUANTILES normalise -> state-in-prompt ->
+tokenise -> device; and back: unnormalise -> absolute actions -> cpu (π0.5's order).
+"""
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from lerobot.lerobot_types import EnvTransition, TransitionKey
+from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
+from lerobot.processor import (
+    AbsoluteActionsProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStep,
+    ProcessorStepRegistry,
+    RelativeActionsProcessorStep,
+    TokenizerProcessorStep,
+    make_default_policy_processor_steps,
+    make_policy_processor_pipelines,
+)
+from lerobot.utils.constants import OBS_STATE
+
+from .configuration_cr import CRConfig
+from .tiny_tokenizer import load_tokenizer
+
+
+@ProcessorStepRegistry.register(name="cr_tokenizer_processor")
+@dataclass
+class CRTokenizerProcessorStep(TokenizerProcessorStep):
+    """LeRobot's tokenizer step that also resolves the packaged tiny tokenizer by name and
+    says what to pass when a Hub tokenizer cannot be downloaded."""
+
+    def __post_init__(self):
+        if self.tokenizer is not None or self.tokenizer_name is None:
+            super().__post_init__()
+        else:
+            self.input_tokenizer = load_tokenizer(self.tokenizer_name)
+
+
+@ProcessorStepRegistry.register(name="cr_prepare_state_tokenizer_processor_step")
+@dataclass
+class CRPrepareStateTokenizerProcessorStep(Pi05PrepareStateTokenizerProcessorStep):
+    """π0.5's prompt "Task: ..., State: <256-bin digits>;\\nAction: ", with errors that name the fix."""
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        if transition.get(TransitionKey.OBSERVATION, {}).get(OBS_STATE) is None:
+            raise ValueError(
+                f"CR needs '{OBS_STATE}' (it is written into the prompt): the dataset or robot has no state; "
+                "map yours to it with --rename_map or record one."
+            )
+        tasks = (transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}).get(self.task_key)
+        if tasks is None or (not isinstance(tasks, str) and any(not isinstance(t, str) or not t.strip() for t in tasks)):
+            raise ValueError(
+                f"CR needs a task string per sample under '{self.task_key}' (the language instruction); "
+                f"got {tasks!r}. Pass task=... to the robot/env or set the dataset's tasks."
+            )
+        return super().__call__(transition)
+
+
+def make_cr_pre_post_processors(
+    config: CRConfig,
+    dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    relative_step = RelativeActionsProcessorStep(
+        enabled=config.use_relative_actions,
+        exclude_joints=config.relative_exclude_joints,
+        action_names=config.action_feature_names,
+    )
+    steps = make_default_policy_processor_steps(config, dataset_stats)
+    input_steps: list[ProcessorStep] = [
+        steps.rename_observations,
+        steps.add_batch_dim,
+        relative_step,
+        steps.normalize,  # before the prompt: the state is discretised from [-1, 1]
+        CRPrepareStateTokenizerProcessorStep(max_state_dim=config.max_state_dim),
+        CRTokenizerProcessorStep(
+            tokenizer_name=config.tokenizer_name,
+            max_length=config.tokenizer_max_length,
+            padding_side="right",
+            padding="max_length",
+        ),
+        steps.to_device,
+    ]
+    output_steps: list[ProcessorStep] = [
+        steps.unnormalize,
+        AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
+        steps.to_cpu,
+    ]
+    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
