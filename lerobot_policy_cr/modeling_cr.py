@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 from huggingface_hub import hf_hub_download, save_torch_state_dict
-from huggingface_hub.errors import EntryNotFoundError
+from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
@@ -304,58 +304,63 @@ class CRPolicy(PI05Policy):
             )
         return tokens, batch[OBS_LANGUAGE_ATTENTION_MASK]
 
-    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        """L = L_fm + lambda_rec L_rec + lambda_mmd MMD + lambda_verify L_verify (per sample for "none")."""
+    def loss_weights(self) -> dict[str, float]:
+        """The weight of each loss term this configuration has (absent terms are ablated)."""
+        weights = {"fm": 1.0}
+        if self.config.wae_enabled:
+            weights |= {"wae_rec": self.config.wae_rec_weight, "mmd": self.config.wae_mmd_weight}
+        if self.teacher is not None:
+            weights["verify"] = self.config.verify_weight
+        return weights
+
+    def compute_losses(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], Thoughts | None]:
+        """Every term of the objective per sample, (B,) each (MMD, a batch term, is broadcast)."""
         images, img_masks = self._preprocess_images(batch)
         tokens, masks = self._language(batch)
         actions = self.prepare_action(batch)
         noise = self.model.sample_noise(actions.shape, actions.device)
         time = self.model.sample_time(actions.shape[0], actions.device)
         t = time[:, None, None]
-        x_t = t * noise + (1 - t) * actions
-        u_t = noise - actions
-        action_dim = self.config.output_features[ACTION].shape[0]
-        valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(actions[..., 0], dtype=torch.bool)
+        x_t = t * noise + (1 - t) * actions  # x_t = (1 - t) a + t eps
+        u_t = (noise - actions)[..., : self.config.output_features[ACTION].shape[0]]  # u_t = eps - a
+        valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(u_t[..., 0], dtype=torch.bool)
 
-        num_slots = self.active_thought_slots
         context = self.model.encode_prefix(images, img_masks, tokens, masks)
-        thoughts = self.model.think(context, num_slots)
+        thoughts = self.model.think(context, self.active_thought_slots)
         velocity = self.model.velocity(context, x_t, time)
-        losses = {"fm": masked_velocity_loss(velocity[..., :action_dim], u_t[..., :action_dim], valid)}
+        losses = {"fm": masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)}
         zero = torch.zeros_like(losses["fm"])
-        weights = {"fm": 1.0}
-
         if self.config.wae_enabled:
-            weights |= {"wae_rec": self.config.wae_rec_weight, "mmd": self.config.wae_mmd_weight}
-            if thoughts is None:
-                losses |= {"wae_rec": zero, "mmd": zero}
-            else:
-                losses["wae_rec"] = reconstruction_loss(thoughts.tau, thoughts.tau_hat)
-                mmd = global_imq_mmd(thoughts.code.flatten(0, 1), self.config.imq_scales)
-                losses["mmd"] = mmd.expand_as(zero)
-
+            losses["wae_rec"] = zero if thoughts is None else reconstruction_loss(thoughts.tau, thoughts.tau_hat)
+            losses["mmd"] = (
+                zero if thoughts is None else global_imq_mmd(thoughts.code.flatten(0, 1), self.config.imq_scales).expand_as(zero)
+            )
         if self.teacher is not None:
-            weights["verify"] = self.config.verify_weight
-            if thoughts is None:
-                losses["verify"] = zero
-            else:
-                with torch.no_grad():  # the prefix never attends to thoughts: no gradient to z there
-                    teacher_context = self.teacher.encode_prefix(images, img_masks, tokens, masks)
-                self.teacher.commit_codes(teacher_context, thoughts.code)
-                teacher_velocity = self.teacher.velocity(teacher_context, x_t, time)
-                losses["verify"] = masked_velocity_loss(
-                    teacher_velocity[..., :action_dim], u_t[..., :action_dim], valid
-                )
+            losses["verify"] = zero if thoughts is None else self._verify_loss(images, img_masks, tokens, masks, thoughts.code, x_t, time, u_t, valid)
+        return losses, thoughts
 
+    def _verify_loss(self, images, img_masks, tokens, masks, codes, x_t, time, u_t, valid) -> Tensor:
+        """L_verify (B,): the teacher acts from the student's codes z (paper, "Reusable reasoning
+        through self-verification"); its gradient reaches the student only through z."""
+        with torch.no_grad():  # the prefix never attends to thoughts: no path to z there
+            context = self.teacher.encode_prefix(images, img_masks, tokens, masks)
+        self.teacher.commit_codes(context, codes)
+        velocity = self.teacher.velocity(context, x_t, time)
+        return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """L = L_fm + lambda_rec L_rec + lambda_mmd MMD + lambda_verify L_verify: a scalar, or (B,)
+        per sample for reduction="none". The dict holds each term's batch mean for logging."""
+        losses, thoughts = self.compute_losses(batch)
+        weights = self.loss_weights()
         per_sample = sum(weights[name] * loss for name, loss in losses.items())
         info = {name: loss.mean().item() for name, loss in losses.items()}
         if self.config.use_thoughts:
-            info["active_slots"] = float(num_slots)
+            info["active_slots"] = float(self.active_thought_slots)
         if thoughts is not None and self.config.use_gaussian_latent:
             info |= {"z_mean": thoughts.code.mean().item(), "z_std": thoughts.code.std().item()}
-        loss = per_sample if reduction == "none" else per_sample.mean()
         info["loss"] = per_sample.mean().item()
-        return loss, info
+        return (per_sample if reduction == "none" else per_sample.mean()), info
 
     # ----------------------------------------------------------------- inference
     @torch.no_grad()
@@ -415,6 +420,7 @@ class CRPolicy(PI05Policy):
 
 
 def _checkpoint_file(name_or_path, filename: str, hub_kwargs: dict, required: bool) -> str | None:
+    """Path of `filename` in a local checkpoint directory or a Hub repo; None if absent and optional."""
     if os.path.isdir(name_or_path):
         path = os.path.join(name_or_path, filename)
         if os.path.isfile(path):
@@ -424,14 +430,13 @@ def _checkpoint_file(name_or_path, filename: str, hub_kwargs: dict, required: bo
         return None
     try:
         return hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs)
-    except EntryNotFoundError:
-        if required:
-            raise
-        return None
-    except Exception as error:  # offline, unknown repo, gated
+    except Exception as error:
+        repo_lacks_file = isinstance(error, EntryNotFoundError) and not isinstance(error, LocalEntryNotFoundError)
         if not required:
             return None
-        raise FileNotFoundError(
+        if repo_lacks_file:
+            raise
+        raise FileNotFoundError(  # offline, unknown or gated repo
             f"Could not get {filename} of {name_or_path!r} from the Hugging Face Hub ({type(error).__name__}). "
             "Offline, pass a local directory that holds it: --policy.pretrained_path=<dir> "
             "(or --policy.path=<dir> for lerobot-eval)."

@@ -1,0 +1,123 @@
+import json
+
+import pytest
+import torch
+from huggingface_hub import save_torch_state_dict
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
+from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
+
+from lerobot_policy_cr import CRConfig
+from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy
+from tiny import tiny_batch, tiny_config
+
+
+def trained_policy(steps=2, **overrides):
+    torch.manual_seed(0)
+    policy = CRPolicy(tiny_config(**overrides))
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    batch = tiny_batch(policy.config)
+    for _ in range(steps):
+        loss, _ = policy(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        policy.update()
+    return policy
+
+
+def test_save_load_gives_identical_actions_teacher_and_step(tmp_path):
+    policy = trained_policy()
+    policy.save_pretrained(tmp_path)
+    assert {"config.json", "model.safetensors", "teacher.safetensors"} <= {p.name for p in tmp_path.iterdir()}
+    loaded = CRPolicy.from_pretrained(tmp_path)
+    assert int(loaded.training_step) == 2
+    for a, b in zip(policy.teacher.state_dict().values(), loaded.teacher.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    batch = tiny_batch(policy.config)
+    noise = torch.randn(2, 16, 32)
+    assert torch.equal(policy.predict_action_chunk(batch, noise=noise), loaded.predict_action_chunk(batch, noise=noise))
+
+
+def test_inference_artefact_without_teacher_loads_and_teacher_starts_as_student(tmp_path):
+    policy = trained_policy()
+    policy.save_pretrained(tmp_path)
+    (tmp_path / "teacher.safetensors").unlink()
+    loaded = CRPolicy.from_pretrained(tmp_path)
+    for a, b in zip(loaded.model.state_dict().values(), loaded.teacher.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
+def pi05_format_checkpoint(directory, policy):
+    """What a π0.5 checkpoint holds: the backbone and projections under `model.`, nothing of CR."""
+    state = {k: v for k, v in policy.state_dict().items() if k.startswith("model.") and not k.startswith("model.thoughts.")}
+    save_torch_state_dict(state, directory)
+    return state
+
+
+def test_pi05_checkpoint_warm_starts_student_and_teacher_strictly(tmp_path, caplog):
+    source = trained_policy()
+    state = pi05_format_checkpoint(tmp_path, source)
+    torch.manual_seed(5)
+    fresh = CRPolicy(source.config)
+    torch.manual_seed(5)
+    with caplog.at_level("INFO"):
+        loaded = CRPolicy.from_pretrained(tmp_path, config=source.config)
+    assert "model.thoughts.slot_queries" in caplog.text
+    for key, value in state.items():
+        assert torch.equal(loaded.state_dict()[key], value)
+        assert torch.equal(loaded.teacher.state_dict()[key.removeprefix("model.")], value)
+    assert torch.equal(loaded.model.thoughts.slot_queries, fresh.model.thoughts.slot_queries)  # fresh init
+    assert int(loaded.training_step) == 0
+
+
+@pytest.mark.parametrize("corruption", ["drop", "rename", "extra"])
+def test_corrupted_checkpoint_key_lists_fail(tmp_path, corruption):
+    source = trained_policy(steps=0)
+    state = {k: v for k, v in source.state_dict().items() if not k.startswith("teacher.")}
+    key = "model.paligemma_with_expert.gemma_expert.model.layers.1.mlp.up_proj.weight"
+    if corruption == "drop":
+        state.pop(key)
+    elif corruption == "rename":
+        state[key.replace("up_proj", "upproj")] = state.pop(key)
+    else:
+        state["model.extra_head.weight"] = torch.zeros(2)
+    save_torch_state_dict(state, tmp_path)
+    with pytest.raises(KeyError, match="missing|Unexpected"):
+        CRPolicy.from_pretrained(tmp_path, config=source.config)
+
+
+def test_cr_checkpoint_missing_a_cr_key_fails(tmp_path):
+    source = trained_policy(steps=0)
+    state = {k: v for k, v in source.state_dict().items() if not k.startswith(("teacher.", "model.thoughts.encoder."))}
+    save_torch_state_dict(state, tmp_path)
+    with pytest.raises(KeyError, match="thoughts.encoder"):
+        CRPolicy.from_pretrained(tmp_path, config=source.config)
+
+
+def test_missing_weights_offline_name_the_fix():
+    with pytest.raises((FileNotFoundError, OSError), match="local directory"):
+        CRPolicy.from_pretrained("lerobot/pi05_base", config=tiny_config())
+
+
+def _shapes(module):
+    return {k: tuple(v.shape) for k, v in module.state_dict().items()}
+
+
+def test_full_size_student_has_exactly_pi05_weights_plus_the_thought_interface():
+    """Built on the meta device: no memory, but every key and shape of the π0.5 sizes."""
+    with torch.device("meta"):
+        pi05 = PI05Pytorch(PI05Config(chunk_size=16, n_action_steps=16))
+        cr = CRModel(CRConfig())
+    pi05_shapes, cr_shapes = _shapes(pi05), _shapes(cr)
+    thought_keys = {k for k in cr_shapes if k.startswith("thoughts.")}
+    assert {k: s for k, s in cr_shapes.items() if k not in thought_keys} == pi05_shapes
+    assert cr_shapes["thoughts.slot_queries"] == (2, 2048)
+    assert cr_shapes["thoughts.encoder.2.weight"] == (128, 2048)
+
+
+def test_saved_config_round_trips_with_portable_names(tmp_path):
+    policy = trained_policy(steps=0)
+    policy.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["type"] == "cr" and saved["tokenizer_name"] == "lerobot_policy_cr:tiny_tokenizer"
+    assert CRConfig.from_pretrained(tmp_path).thought_curriculum_steps == policy.config.thought_curriculum_steps

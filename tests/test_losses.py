@@ -1,0 +1,86 @@
+import os
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from lerobot_policy_cr.losses import global_imq_mmd, imq_kernel, imq_mmd, masked_velocity_loss, reconstruction_loss
+
+
+def test_masked_velocity_loss_hand_value_and_padding():
+    v = torch.zeros(2, 3, 2)
+    u = torch.tensor([[[1.0, 1.0], [2.0, 0.0], [9.0, 9.0]], [[0.0, 2.0], [0.0, 0.0], [0.0, 0.0]]])
+    valid = torch.tensor([[True, True, False], [True, False, False]])
+    # sample 0: ((1 + 1) / 2 + (4 + 0) / 2) / 2 = 1.5; sample 1: ((0 + 4) / 2) / 1 = 2
+    assert torch.allclose(masked_velocity_loss(v, u, valid), torch.tensor([1.5, 2.0]))
+    u_changed = u.clone()
+    u_changed[0, 2] = -100.0  # a padded step adds nothing
+    assert torch.equal(masked_velocity_loss(v, u, valid), masked_velocity_loss(v, u_changed, valid))
+
+
+def test_reconstruction_loss_is_per_element_mean():
+    tau = torch.zeros(2, 2, 3)
+    tau_hat = torch.ones(2, 2, 3) * torch.tensor([1.0, 2.0])[:, None, None]
+    assert torch.allclose(reconstruction_loss(tau, tau_hat), torch.tensor([1.0, 4.0]))
+
+
+def test_imq_mmd_hand_computed_value():
+    # d_z = 1, one scale: C = 2, k(a, b) = 2 / (2 + (a - b)^2)
+    z, prior = torch.tensor([[0.0], [1.0]]), torch.tensor([[0.0], [2.0]])
+    assert torch.allclose(imq_kernel(z, prior, (1.0,)), torch.tensor([[1.0, 1 / 3], [2 / 3, 2 / 3]]))
+    # k_zz = 2 * (2/3) / 2, k_pp = 2 * (1/3) / 2, k_zp = (1 + 1/3 + 2/3 + 2/3) / 4
+    expected = 2 / 3 + 1 / 3 - 2 * (8 / 3) / 4
+    assert imq_mmd(z, prior, (1.0,)).item() == pytest.approx(expected, abs=1e-6)
+
+
+def test_imq_mmd_near_zero_for_the_prior_and_large_for_shifted_codes():
+    scales = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+    torch.manual_seed(0)
+    matched = imq_mmd(torch.randn(400, 8), torch.randn(400, 8), scales).abs().item()
+    shifted = imq_mmd(torch.randn(400, 8) + 1.0, torch.randn(400, 8), scales).item()
+    collapsed = imq_mmd(0.1 * torch.randn(400, 8), torch.randn(400, 8), scales).item()
+    assert matched < 0.02
+    assert shifted > 20 * matched and shifted > 0.2
+    assert collapsed > 1.0
+
+
+def _sizes():
+    return [3, 2]  # unequal shards: the gather pads and trims
+
+
+def _rank_codes(rank):
+    return torch.arange(_sizes()[rank] * 4, dtype=torch.float32).reshape(-1, 4) / 7.0 - rank
+
+
+def _prior_seed(rank):
+    return 1000 + rank
+
+
+def _distributed_worker(rank, world, init_file, results):
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    z = _rank_codes(rank).requires_grad_(True)
+    torch.manual_seed(_prior_seed(rank))
+    mmd = global_imq_mmd(z, (0.5, 1.0, 2.0))
+    mmd.backward()
+    results[rank] = (mmd.item(), (z.grad / world).tolist())  # DDP averages over ranks
+    dist.destroy_process_group()
+
+
+def test_two_process_gloo_mmd_equals_one_process_on_the_concatenated_batch(tmp_path):
+    manager = mp.Manager()
+    results = manager.dict()
+    mp.spawn(_distributed_worker, args=(2, str(tmp_path / "init"), results), nprocs=2, join=True)
+
+    z = torch.cat([_rank_codes(0), _rank_codes(1)]).requires_grad_(True)
+    priors = []
+    for rank in range(2):
+        torch.manual_seed(_prior_seed(rank))
+        priors.append(torch.randn(_sizes()[rank], 4))
+    single = imq_mmd(z, torch.cat(priors), (0.5, 1.0, 2.0))
+    single.backward()
+    for rank in range(2):
+        value, grad = results[rank]
+        assert value == pytest.approx(single.item(), abs=1e-6)
+    grads = torch.tensor(results[0][1] + results[1][1])
+    assert torch.allclose(grads, z.grad, atol=1e-6)

@@ -1,0 +1,256 @@
+import pytest
+import torch
+from lerobot.policies.common.vla_utils import make_att_2d_masks
+
+from lerobot_policy_cr.modeling_cr import CRPolicy
+from tiny import ACTION_DIM, model_inputs, tiny_batch, tiny_config
+
+
+def make_policy(**overrides) -> CRPolicy:
+    torch.manual_seed(0)
+    return CRPolicy(tiny_config(**overrides))
+
+
+def cache_free_thoughts(model, inputs, num_slots):
+    """Reference: slot i recomputed from scratch over [prefix, tau_hat_<i, query_i] in one pass."""
+    embs, pad, att = model.embed_prefix(*inputs)
+    batch = embs.shape[0]
+    taus, tau_hats = [], []
+    for i in range(num_slots):
+        query = model.thoughts.slot_queries[i].expand(batch, 1, -1)
+        sequence = torch.cat([embs, *tau_hats, query], dim=1)
+        new = torch.ones(batch, i + 1, dtype=torch.bool)
+        seq_pad, seq_att = torch.cat([pad, new], 1), torch.cat([att, new], 1)  # each slot its own block
+        hidden, _ = model._vlm_pass(sequence, make_att_2d_masks(seq_pad, seq_att), torch.cumsum(seq_pad, 1) - 1, None)
+        tau = hidden[:, -1:].float()
+        taus.append(tau)
+        tau_hats.append(model.thoughts.decode(model.thoughts.encode(tau)))
+    return torch.cat(taus, 1), torch.cat(tau_hats, 1)
+
+
+def test_tiny_size_is_well_under_five_million_parameters():
+    policy = make_policy()
+    assert sum(p.numel() for p in policy.model.parameters()) < 1_000_000
+
+
+def test_sequential_cached_thoughts_equal_a_cache_free_recomputation():
+    policy = make_policy(num_thought_slots=3)
+    inputs = model_inputs(policy, tiny_batch(policy.config))
+    with torch.no_grad():
+        context = policy.model.encode_prefix(*inputs)
+        thoughts = policy.model.think(context, 3)
+        tau, tau_hat = cache_free_thoughts(policy.model, inputs, 3)
+    assert thoughts.tau.shape == (2, 3, 64) and thoughts.code.shape == (2, 3, 128)
+    assert torch.allclose(thoughts.tau, tau, atol=1e-5)
+    assert torch.allclose(thoughts.tau_hat, tau_hat, atol=1e-5)
+    assert context.cache.get_seq_length() == context.pad.shape[1] == tau.shape[1] + inputs[3].shape[1] + 2 * 4
+
+
+def test_cached_action_expert_equals_joint_attention_over_prefix_thoughts_and_actions():
+    """The expert over the cache computes what π0.5's joint (training) pass computes over the
+    whole sequence [prefix, committed thoughts, actions] with the CR mask."""
+    policy = make_policy()
+    model = policy.model
+    inputs = model_inputs(policy, tiny_batch(policy.config))
+    x_t, time = torch.randn(2, 16, 32), torch.tensor([0.3, 0.9])
+    with torch.no_grad():
+        context = model.encode_prefix(*inputs)
+        thoughts = model.think(context, 2)
+        cached = model.velocity(context, x_t, time)
+        embs, pad, att = model.embed_prefix(*inputs)
+        suffix, suffix_pad, suffix_att, cond = model.embed_suffix(x_t, time)
+        ones = torch.ones(2, 2, dtype=torch.bool)
+        full_pad = torch.cat([pad, ones, suffix_pad], 1)
+        full_att = torch.cat([att.long(), ones.long(), suffix_att.long()], 1)
+        from lerobot.policies.common.vla_utils import prepare_attention_masks_4d
+
+        (_, out), _ = model.paligemma_with_expert.forward(
+            attention_mask=prepare_attention_masks_4d(make_att_2d_masks(full_pad, full_att)),
+            position_ids=torch.cumsum(full_pad, 1) - 1,
+            inputs_embeds=[torch.cat([embs, thoughts.tau_hat], 1), suffix],
+            use_cache=False,
+            adarms_cond=[None, cond],
+        )
+        joint = model.action_out_proj(out.float())
+    assert torch.allclose(cached, joint, atol=1e-5)
+
+
+def test_thought_causality():
+    policy = make_policy()
+    model = policy.model
+    batch = tiny_batch(policy.config)
+    inputs = model_inputs(policy, batch)
+    x_t, time = torch.randn(2, 16, 32), torch.full((2,), 0.5)
+
+    def run(perturb_second=False, inputs=inputs):
+        calls = []
+        decode = model.thoughts.decode
+
+        def perturbed(code):
+            calls.append(code)
+            out = decode(code)
+            return out + 3.0 if perturb_second and len(calls) == 2 else out
+
+        model.thoughts.decode = perturbed
+        try:
+            with torch.no_grad():
+                context = model.encode_prefix(*inputs)
+                thoughts = model.think(context, 2)
+                return thoughts, model.velocity(context, x_t, time)
+        finally:
+            del model.thoughts.decode
+
+    base, v_base = run()
+    changed, v_changed = run(perturb_second=True)
+    assert torch.equal(base.tau[:, 0], changed.tau[:, 0])  # tau_1 does not see tau_hat_2
+    assert not torch.allclose(v_base, v_changed)  # the action expert consumes tau_hat_2
+    images, img_masks, tokens, masks = inputs
+    other = ([images[0] + 0.5, images[1]], img_masks, tokens, masks)
+    moved, _ = run(inputs=other)
+    assert not torch.allclose(base.tau[:, 0], moved.tau[:, 0], atol=1e-4)  # tau_1 reads the image
+
+
+@pytest.mark.parametrize("chunk_causal", [True, False])
+def test_chunk_k_actions_ignore_noise_of_later_chunks(chunk_causal):
+    policy = make_policy(use_chunk_causal_mask=chunk_causal)
+    batch = tiny_batch(policy.config)
+    noise = torch.randn(2, 16, 32)
+    later = noise.clone()
+    later[:, 12:] += 1.0  # the last chunk (C = 4)
+    first = policy.predict_action_chunk(batch, noise=noise)
+    second = policy.predict_action_chunk(batch, noise=later)
+    assert first.shape == (2, 16, ACTION_DIM)
+    if chunk_causal:
+        assert torch.equal(first[:, :12], second[:, :12])
+    else:
+        assert not torch.allclose(first[:, :12], second[:, :12])
+    assert not torch.allclose(first[:, 12:], second[:, 12:])
+
+
+def test_verify_loss_reaches_the_student_only_through_z():
+    policy = make_policy(num_thought_slots=1)  # with more, z_2 depends on the student's decoded tau_hat_1
+    policy.train()
+    losses, _ = policy.compute_losses(tiny_batch(policy.config))
+    losses["verify"].mean().backward()
+    thoughts = policy.model.thoughts
+    assert thoughts.slot_queries.grad.abs().sum() > 0
+    assert all(p.grad.abs().sum() > 0 for p in thoughts.encoder.parameters())
+    assert all(p.grad is None for p in policy.teacher.parameters())
+    assert all(p.grad is None for p in thoughts.decoder.parameters())  # the teacher decodes with its own psi_bar
+    assert policy.model.action_out_proj.weight.grad is None  # the student's expert is not on its path
+    optimised = {id(p) for p in policy.get_optim_params()}
+    assert not optimised & {id(p) for p in policy.teacher.parameters()}
+
+
+def test_one_update_moves_the_teacher_by_exactly_one_minus_gamma_times_the_gap():
+    policy = make_policy(ema_decay=0.75)
+    with torch.no_grad():
+        for p in policy.model.parameters():
+            p.add_(torch.randn_like(p))
+    student = [p.detach().clone() for p in policy.model.parameters()]
+    before = [p.detach().clone() for p in policy.teacher.parameters()]
+    policy.update()
+    for s, b, a in zip(student, before, policy.teacher.parameters(), strict=True):
+        assert torch.allclose(a - b, 0.25 * (s - b), atol=1e-6)
+    assert int(policy.training_step) == 1
+
+
+def test_curriculum_counts_in_the_policy_state():
+    policy = make_policy(thought_curriculum_steps=(0, 4), num_thought_slots=2)
+    batch = tiny_batch(policy.config)
+    seen = []
+    for _ in range(5):
+        _, info = policy(batch)
+        seen.append(info["active_slots"])
+        policy.update()
+    assert seen == [1.0, 1.0, 2.0, 2.0, 2.0]
+
+
+def _keys(policy):
+    return set(policy.state_dict())
+
+
+@pytest.mark.parametrize(
+    "switch, removed_prefixes, removed_losses",
+    [
+        ("use_gaussian_latent", ("model.thoughts.encoder.", "model.thoughts.decoder.", "teacher.thoughts.encoder.", "teacher.thoughts.decoder."), {"wae_rec", "mmd"}),
+        ("use_chunk_causal_mask", (), set()),
+        ("use_thoughts", ("model.thoughts.", "teacher."), {"wae_rec", "mmd", "verify"}),
+        ("use_self_verification", ("teacher.",), {"verify"}),
+    ],
+)
+def test_each_ablation_builds_trains_and_removes_exactly_its_parts(switch, removed_prefixes, removed_losses):
+    full, ablated = make_policy(), make_policy(**{switch: False})
+    expected = {k for k in _keys(full) if not k.startswith(removed_prefixes)}
+    assert _keys(ablated) == expected
+    batch = tiny_batch(ablated.config)
+    full_loss, full_info = full(batch)
+    ablated.train()
+    optimizer = torch.optim.AdamW(ablated.get_optim_params(), lr=1e-3)
+    loss, info = ablated(batch)
+    loss.backward()
+    optimizer.step()
+    ablated.update()
+    assert torch.isfinite(loss)
+    terms = {"fm", "wae_rec", "mmd", "verify"}
+    assert set(info) & terms == (set(full_info) & terms) - removed_losses
+    if switch == "use_chunk_causal_mask":
+        assert ablated.model._suffix_block_starts.tolist() == [1] + [0] * 15
+        assert full.model._suffix_block_starts.tolist() == [1, 0, 0, 0] * 4
+
+
+def test_reduction_none_gives_per_sample_losses_with_the_same_mean():
+    policy = make_policy()
+    batch = tiny_batch(policy.config, batch_size=3)
+    torch.manual_seed(1)
+    mean, _ = policy(batch)
+    torch.manual_seed(1)
+    per_sample, info = policy(batch, reduction="none")
+    assert per_sample.shape == (3,)
+    assert per_sample.mean().item() == pytest.approx(mean.item(), rel=1e-5)
+    assert {"fm", "wae_rec", "mmd", "verify", "active_slots", "z_mean", "z_std", "loss"} <= set(info)
+    assert all(isinstance(v, float) for v in info.values())
+
+
+def test_padded_action_steps_do_not_enter_the_losses():
+    policy = make_policy()
+    batch = tiny_batch(policy.config)
+    batch["action_is_pad"][:, 12:] = True  # the last chunk: earlier chunks never attend to it
+    changed = {**batch, "action": batch["action"].clone()}
+    changed["action"][:, 12:] = 100.0
+    torch.manual_seed(3)
+    a, _ = policy.compute_losses(batch)
+    torch.manual_seed(3)
+    b, _ = policy.compute_losses(changed)
+    for name in ("fm", "verify"):
+        assert torch.allclose(a[name], b[name])
+
+
+def test_select_action_serves_the_queue_and_thinks_once_per_horizon():
+    policy = make_policy(n_action_steps=4)
+    batch = tiny_batch(policy.config, batch_size=1)
+    calls = []
+    think = policy.model.think
+    policy.model.think = lambda *a, **k: calls.append(1) or think(*a, **k)
+    actions = [policy.select_action(batch) for _ in range(8)]
+    assert len(calls) == 2 and actions[0].shape == (1, ACTION_DIM)
+    assert policy.latest_latent_codes.shape == (1, 2, 128)
+    policy.reset()
+    policy.select_action(batch)
+    assert len(calls) == 3
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda b: [b.pop(k) for k in list(b) if k.startswith("observation.images")], "image features are missing"),
+        (lambda b: b.pop("observation.language.tokens"), "CR preprocessor"),
+        (lambda b: b["observation.language.tokens"].fill_(5000), "outside the model's vocabulary"),
+    ],
+)
+def test_bad_batches_are_clear_errors(mutate, message):
+    policy = make_policy()
+    batch = tiny_batch(policy.config)
+    mutate(batch)
+    with pytest.raises(ValueError, match=message):
+        policy(batch)

@@ -1,0 +1,49 @@
+"""Shared builders for the tests: a tiny CR config and a batch as the CR preprocessor makes it."""
+
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_policy_cr import CRConfig
+
+IMAGE = 32
+STATE_DIM = 4
+ACTION_DIM = 3
+CAMERAS = ("observation.images.top", "observation.images.wrist")
+
+
+def tiny_config(**overrides) -> CRConfig:
+    settings = dict(
+        paligemma_variant="gemma_tiny",
+        action_expert_variant="gemma_tiny",
+        image_resolution=(IMAGE, IMAGE),
+        tokenizer_max_length=16,
+        thought_curriculum_steps=(0, 0),
+        device="cpu",
+        input_features={
+            **{camera: PolicyFeature(FeatureType.VISUAL, (3, IMAGE, IMAGE)) for camera in CAMERAS},
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+    )
+    settings.update(overrides)
+    return CRConfig(**settings)
+
+
+def tiny_batch(config: CRConfig, batch_size: int = 2, seed: int = 0) -> dict:
+    generator = torch.Generator().manual_seed(seed)
+    length = config.tokenizer_max_length
+    masks = torch.ones(batch_size, length, dtype=torch.bool)
+    masks[0, length - 4 :] = False  # one padded prompt
+    return {
+        **{camera: torch.rand(batch_size, 3, IMAGE, IMAGE, generator=generator) for camera in CAMERAS},
+        "observation.state": torch.rand(batch_size, STATE_DIM, generator=generator),
+        "observation.language.tokens": torch.randint(4, 800, (batch_size, length), generator=generator),
+        "observation.language.attention_mask": masks,
+        "action": torch.randn(batch_size, config.chunk_size, ACTION_DIM, generator=generator),
+        "action_is_pad": torch.zeros(batch_size, config.chunk_size, dtype=torch.bool),
+    }
+
+
+def model_inputs(policy, batch):
+    images, img_masks = policy._preprocess_images(batch)
+    return images, img_masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"]
