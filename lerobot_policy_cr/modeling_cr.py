@@ -132,6 +132,15 @@ class CRModel(PI05Pytorch):
             torch.set_float32_matmul_precision("high")
             self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
 
+    def gradient_checkpointing_enable(self):
+        """Checkpoint the vision tower and π0.5's embedding and projection functions.
+
+        π0.5 checkpoints its single joint pass; CR's Gemma passes read and extend a KV cache,
+        which transformers' checkpointing switches off, so those are not checkpointed.
+        """
+        self.gradient_checkpointing_enabled = True
+        self.paligemma_with_expert.paligemma.model.vision_tower.gradient_checkpointing = True
+
     @property
     def vlm_dtype(self) -> torch.dtype:
         return self.paligemma_with_expert.paligemma.model.language_model.layers[0].self_attn.q_proj.weight.dtype

@@ -254,3 +254,28 @@ def test_bad_batches_are_clear_errors(mutate, message):
     mutate(batch)
     with pytest.raises(ValueError, match=message):
         policy(batch)
+
+
+def test_gradient_checkpointing_trains_with_identical_loss_and_gradients():
+    plain, checkpointed = make_policy(), make_policy(gradient_checkpointing=True)
+    assert checkpointed.model.gradient_checkpointing_enabled
+    batch = tiny_batch(plain.config)
+    results = []
+    for policy in (plain, checkpointed):
+        policy.train()
+        torch.manual_seed(2)
+        loss, _ = policy(batch)
+        loss.backward()
+        results.append((loss.detach(), policy.model.thoughts.slot_queries.grad.clone()))
+    assert torch.allclose(results[0][0], results[1][0], atol=1e-6)
+    assert torch.allclose(results[0][1], results[1][1], atol=1e-6)
+
+
+def test_bfloat16_backbone_trains_and_acts():
+    policy = make_policy(dtype="bfloat16")
+    assert policy.model.vlm_dtype == torch.bfloat16
+    batch = tiny_batch(policy.config)
+    loss, _ = policy(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and policy.model.thoughts.slot_queries.grad.isfinite().all()
+    assert policy.predict_action_chunk(batch).isfinite().all()

@@ -1,0 +1,110 @@
+import json
+
+import pytest
+import torch
+from lerobot.processor import PolicyProcessorPipeline
+
+from lerobot_policy_cr import make_cr_pre_post_processors
+from lerobot_policy_cr.modeling_cr import CRPolicy
+from lerobot_policy_cr.processor_cr import CRTokenizerProcessorStep
+from tiny import ACTION_DIM, CAMERAS, IMAGE, STATE_DIM, tiny_config
+
+
+def stats():
+    def quantiles(dim):
+        return {
+            "q01": -torch.ones(dim),
+            "q99": torch.ones(dim) * 3,
+            "min": -torch.ones(dim) * 2,
+            "max": torch.ones(dim) * 4,
+            "mean": torch.zeros(dim),
+            "std": torch.ones(dim),
+        }
+
+    return {"observation.state": quantiles(STATE_DIM), "action": quantiles(ACTION_DIM)}
+
+
+def raw_batch(batch_size=2):
+    return {
+        **{camera: torch.rand(batch_size, 3, IMAGE, IMAGE) for camera in CAMERAS},
+        "observation.state": torch.rand(batch_size, STATE_DIM),
+        "action": torch.rand(batch_size, 16, ACTION_DIM),
+        "task": ["pick up the yellow bowl from the desk", "press the button"][:batch_size],
+    }
+
+
+def test_pipeline_tokenises_the_state_prompt_and_feeds_the_policy(tokenizer_dir):
+    config = tiny_config(tokenizer_name=str(tokenizer_dir), tokenizer_max_length=48)
+    preprocessor, postprocessor = make_cr_pre_post_processors(config, stats())
+    batch = preprocessor(raw_batch())
+    tokens = batch["observation.language.tokens"]
+    assert tokens.shape == (2, 48) and tokens[:, 0].eq(2).all()  # <bos>
+    assert batch["observation.language.attention_mask"].dtype == torch.bool
+    prompt = preprocessor.steps[-2].input_tokenizer.decode(tokens[0], skip_special_tokens=True)
+    assert prompt.startswith("Task: pick up the yellow bowl from the desk, State: ")
+    policy = CRPolicy(config)
+    loss, _ = policy(batch)
+    assert torch.isfinite(loss)
+    actions = postprocessor(policy.predict_action_chunk(batch))
+    assert actions.shape == (2, 16, ACTION_DIM)
+
+
+def test_quantile_normalisation_maps_q01_q99_to_minus_one_one(tokenizer_dir):
+    config = tiny_config(tokenizer_name=str(tokenizer_dir))
+    preprocessor, postprocessor = make_cr_pre_post_processors(config, stats())
+    batch = raw_batch()
+    batch["action"] = torch.tensor([-1.0, 3.0, 1.0]).expand(2, 16, 3).clone()
+    normalised = preprocessor(batch)["action"]
+    assert torch.allclose(normalised[0, 0], torch.tensor([-1.0, 1.0, 0.0]))
+    assert torch.allclose(postprocessor(normalised)[0, 0], torch.tensor([-1.0, 3.0, 1.0]))
+
+
+def test_save_load_round_trip_with_a_portable_tokenizer_name(tmp_path):
+    config = tiny_config(tokenizer_max_length=32)  # the packaged tokenizer
+    preprocessor, postprocessor = make_cr_pre_post_processors(config, stats())
+    preprocessor.save_pretrained(tmp_path)
+    postprocessor.save_pretrained(tmp_path)
+    saved = (tmp_path / "policy_preprocessor.json").read_text()
+    assert '"tokenizer_name": "lerobot_policy_cr:tiny_tokenizer"' in saved
+    assert str(tmp_path) not in saved and "site-packages" not in saved
+    loaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
+    batch = raw_batch()
+    a, b = preprocessor(dict(batch)), loaded(dict(batch))
+    for key in ("observation.language.tokens", "observation.language.attention_mask", "action", "observation.state"):
+        assert torch.equal(a[key], b[key])
+    steps = json.loads(saved)["steps"]
+    assert [s["registry_name"] for s in steps][-3:-1] == ["cr_prepare_state_tokenizer_processor_step", "cr_tokenizer_processor"]
+
+
+@pytest.mark.parametrize(
+    "drop, message",
+    [("observation.state", "needs 'observation.state'"), ("task", "needs a task string")],
+)
+def test_missing_state_or_task_is_a_clear_error(drop, message, tokenizer_dir):
+    preprocessor, _ = make_cr_pre_post_processors(tiny_config(tokenizer_name=str(tokenizer_dir)), stats())
+    batch = raw_batch()
+    batch.pop(drop)
+    with pytest.raises(ValueError, match=message):
+        preprocessor(batch)
+
+
+def test_empty_task_string_is_an_error(tokenizer_dir):
+    preprocessor, _ = make_cr_pre_post_processors(tiny_config(tokenizer_name=str(tokenizer_dir)), stats())
+    batch = raw_batch()
+    batch["task"] = ["", "press the button"]
+    with pytest.raises(ValueError, match="needs a task string"):
+        preprocessor(batch)
+
+
+def test_unreachable_hub_tokenizer_says_what_to_pass():
+    with pytest.raises(OSError, match="--policy.tokenizer_name=<dir>"):
+        CRTokenizerProcessorStep(tokenizer_name="google/paligemma-3b-pt-224")
+
+
+def test_packaged_tokenizer_covers_the_state_digits_and_unseen_words():
+    step = CRTokenizerProcessorStep(tokenizer_name="lerobot_policy_cr:tiny_tokenizer")
+    tokenizer = step.input_tokenizer
+    assert len(tokenizer) <= tiny_config().vocab_size
+    assert all(len(tokenizer(f" {n}", add_special_tokens=False)["input_ids"]) == 1 for n in range(256))
+    ids = tokenizer("Task: grab the zebra-striped thingamajig, State: 7 255;\nAction: ")["input_ids"]
+    assert tokenizer.unk_token_id not in ids

@@ -1,0 +1,70 @@
+"""Stock `lerobot-train --policy.type=cr` on a local dataset: train, checkpoint, resume (CLI, ~1 min)."""
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+LEROBOT_TRAIN = str(Path(sys.executable).with_name("lerobot-train"))
+pytestmark = pytest.mark.slow
+
+
+def train(*args, cwd):
+    result = subprocess.run([LEROBOT_TRAIN, *args], capture_output=True, text=True, cwd=cwd, timeout=900)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result.stdout + result.stderr
+
+
+def test_lerobot_train_logs_cr_losses_saves_the_teacher_and_resumes(tiny_dataset, tokenizer_dir, tmp_path):
+    repo_id, root = tiny_dataset
+    output = tmp_path / "run"
+    log = train(
+        "--policy.type=cr",
+        "--policy.paligemma_variant=gemma_tiny",
+        "--policy.action_expert_variant=gemma_tiny",
+        f"--policy.tokenizer_name={tokenizer_dir}",
+        "--policy.image_resolution=[32,32]",
+        "--policy.tokenizer_max_length=48",
+        "--policy.thought_curriculum_steps=[0,4]",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--wandb.enable=false",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        "--steps=6",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--log_freq=1",
+        "--save_freq=3",
+        "--seed=7",
+        f"--output_dir={output}",
+        cwd=tmp_path,
+    )
+    for part in ("fm", "wae_rec", "mmd", "verify", "active_slots", "z_mean", "z_std"):
+        values = [float(v) for v in re.findall(rf" {part}:(-?[0-9.]+)", log)]
+        assert len(values) == 6 and all(map(torch.isfinite, torch.tensor(values))), part
+    assert re.findall(r"active_slots:([0-9.]+)", log) == ["1.000", "1.000", "2.000", "2.000", "2.000", "2.000"]
+
+    final = output / "checkpoints" / "000006" / "pretrained_model"
+    assert (final / "teacher.safetensors").is_file()
+    assert int(load_file(final / "model.safetensors")["training_step"]) == 6
+
+    # Resume from step 3 in a copy of the run: the teacher and the curriculum continue.
+    resumed = tmp_path / "resumed"
+    shutil.copytree(output, resumed, symlinks=True)
+    shutil.rmtree(resumed / "checkpoints" / "000006")
+    (resumed / "checkpoints" / "last").unlink()  # it pointed at the removed 000006
+    config = resumed / "checkpoints" / "000003" / "pretrained_model" / "train_config.json"
+    config.write_text(config.read_text().replace(str(output), str(resumed)))
+    log = train("--resume=true", f"--config_path={config}", cwd=tmp_path)
+    assert re.findall(r"active_slots:([0-9.]+)", log) == ["2.000", "2.000", "2.000"]
+    again = resumed / "checkpoints" / "000006" / "pretrained_model"
+    assert int(load_file(again / "model.safetensors")["training_step"]) == 6
+    straight, continued = load_file(final / "teacher.safetensors"), load_file(again / "teacher.safetensors")
+    assert straight.keys() == continued.keys()
+    assert all(torch.allclose(straight[k], continued[k], atol=1e-6) for k in straight)
