@@ -68,6 +68,11 @@ class CRConfig(PI05Config):
                 f"policy.n_action_steps={self.n_action_steps} exceeds policy.chunk_size={self.chunk_size}: "
                 "a horizon cannot serve more actions than it predicts"
             )
+        if self.compile_model:
+            raise ValueError(
+                "policy.compile_model=true is not supported by CR: its Gemma passes extend a KV cache "
+                "one thought at a time; leave it false"
+            )
         if self.action_chunk_len < 1 or self.chunk_size % self.action_chunk_len != 0:
             raise ValueError(
                 f"policy.chunk_size={self.chunk_size} (H) is not divisible by policy.action_chunk_len="

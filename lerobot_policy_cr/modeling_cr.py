@@ -128,9 +128,6 @@ class CRModel(PI05Pytorch):
             action_block_starts(config.chunk_size, config.action_chunk_len, config.use_chunk_causal_mask),
             persistent=False,
         )
-        if config.compile_model:
-            torch.set_float32_matmul_precision("high")
-            self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
 
     def gradient_checkpointing_enable(self):
         """Checkpoint the vision tower and π0.5's embedding and projection functions.
@@ -225,6 +222,12 @@ class CRModel(PI05Pytorch):
         )
         context.cache.crop(length)  # the expert appends its tokens to the cache it reads
         return self.action_out_proj(suffix_out[:, -self.config.chunk_size :].float())
+
+    def forward(self, images, img_masks, tokens, masks, x_t, time, num_slots) -> tuple[Tensor, Thoughts | None]:
+        """The student's training pass: prefix, thoughts (with gradients), then v_theta for x_t at t."""
+        context = self.encode_prefix(images, img_masks, tokens, masks)
+        thoughts = self.think(context, num_slots)
+        return self.velocity(context, x_t, time), thoughts
 
     @torch.no_grad()
     def sample_actions(
@@ -334,9 +337,7 @@ class CRPolicy(PI05Policy):
         u_t = (noise - actions)[..., : self.config.output_features[ACTION].shape[0]]  # u_t = eps - a
         valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(u_t[..., 0], dtype=torch.bool)
 
-        context = self.model.encode_prefix(images, img_masks, tokens, masks)
-        thoughts = self.model.think(context, self.active_thought_slots)
-        velocity = self.model.velocity(context, x_t, time)
+        velocity, thoughts = self.model(images, img_masks, tokens, masks, x_t, time, self.active_thought_slots)
         losses = {"fm": masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)}
         zero = torch.zeros_like(losses["fm"])
         if self.config.wae_enabled:

@@ -279,3 +279,13 @@ def test_bfloat16_backbone_trains_and_acts():
     loss.backward()
     assert torch.isfinite(loss) and policy.model.thoughts.slot_queries.grad.isfinite().all()
     assert policy.predict_action_chunk(batch).isfinite().all()
+
+
+def test_empty_cameras_are_added_as_masked_images():
+    policy = make_policy(empty_cameras=1)
+    assert "observation.images.empty_camera_0" in policy.config.image_features
+    batch = tiny_batch(policy.config)
+    images, img_masks = policy._preprocess_images(batch)
+    assert len(images) == 3 and not img_masks[2].any()
+    loss, _ = policy(batch)
+    assert torch.isfinite(loss)
