@@ -17,6 +17,7 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from tempfile import TemporaryDirectory
 
 import torch
 from huggingface_hub import hf_hub_download, save_torch_state_dict
@@ -31,6 +32,7 @@ from torch import Tensor, nn
 
 from .backbone import CRPaliGemmaWithExpert, gemma_config
 from .configuration_cr import CRConfig
+from .hub import model_card, push_folder, write_hub_folder
 from .losses import global_imq_mmd, masked_velocity_loss, reconstruction_loss
 from .thoughts import ThoughtInterface
 
@@ -395,6 +397,18 @@ class CRPolicy(PI05Policy):
         save_torch_state_dict(student, save_directory, filename_pattern="model{suffix}.safetensors", max_shard_size="1000GB")
         if teacher:
             save_torch_state_dict(teacher, save_directory, filename_pattern="teacher{suffix}.safetensors", max_shard_size="1000GB")
+
+    def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):
+        """Upload the inference artefact (no teacher) with a CR model card (`hub.py`)."""
+        if peft_model is not None:
+            raise NotImplementedError("CR does not support PEFT adapters yet: train without --peft")
+        with TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
+            folder = write_hub_folder(self, Path(tmp) / "upload", cfg, state_dict=state_dict, dataset_meta=dataset_meta)
+            local = f"{cfg.output_dir}/checkpoints/last" if cfg is not None else "the output directory"
+            push_folder(folder, self.config.repo_id, self.config.private, local)
+
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        return model_card(self.config, cfg, dataset_meta)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config: CRConfig | None = None, **kwargs) -> "CRPolicy":
