@@ -50,6 +50,12 @@ class CRConfig(PI05Config):
     use_thoughts: bool = True
     use_self_verification: bool = True
 
+    # The instruction used where the env or robot sends an empty one (pusht sends none).
+    default_task: str | None = None
+    # Append the latent codes z of every `predict_action_chunk` call to this JSON-lines file
+    # (e.g. next to lerobot-eval's outputs) for the diagnostics.
+    latent_codes_file: str | None = None
+
     # None: PaliGemma's tokenizer and vocabulary, or the packaged tiny tokenizer for gemma_tiny.
     tokenizer_name: str | None = None
     vocab_size: int | None = None

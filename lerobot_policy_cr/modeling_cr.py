@@ -13,6 +13,7 @@ The losses live in `losses.py`, the thought modules in `thoughts.py`.
 """
 
 import copy
+import json
 import logging
 import os
 from dataclasses import dataclass
@@ -386,7 +387,24 @@ class CRPolicy(PI05Policy):
             images, img_masks, tokens, masks, num_slots=self.active_thought_slots, **kwargs
         )
         self.latest_latent_codes = None if thoughts is None else thoughts.code.detach()
+        if self.config.latent_codes_file and thoughts is not None:
+            self._append_latent_codes()
         return actions[:, :, : self.config.output_features[ACTION].shape[0]]
+
+    def reset(self):
+        """Clear the action queue (called when an episode starts); counts episodes for the codes file."""
+        super().reset()
+        self._episode = getattr(self, "_episode", -1) + 1
+        self._call_in_episode = 0
+
+    def _append_latent_codes(self) -> None:
+        """One JSON line per horizon: {"episode", "call", "codes": (B, N, d_z) nested lists}."""
+        record = {"episode": self._episode, "call": self._call_in_episode, "codes": self.latest_latent_codes.cpu().tolist()}
+        path = Path(self.config.latent_codes_file)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("a") as file:
+            file.write(json.dumps(record) + "\n")
+        self._call_in_episode += 1
 
     # ------------------------------------------------------------ save and load
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:

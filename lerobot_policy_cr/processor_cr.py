@@ -43,7 +43,12 @@ class CRTokenizerProcessorStep(TokenizerProcessorStep):
 @ProcessorStepRegistry.register(name="cr_prepare_state_tokenizer_processor_step")
 @dataclass
 class CRPrepareStateTokenizerProcessorStep(Pi05PrepareStateTokenizerProcessorStep):
-    """π0.5's prompt "Task: ..., State: <256-bin digits>;\\nAction: ", with errors that name the fix."""
+    """π0.5's prompt "Task: ..., State: <256-bin digits>;\\nAction: ", with errors that name the fix.
+
+    `default_task` stands in for an empty task string (envs such as pusht give none).
+    """
+
+    default_task: str | None = None
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
         if transition.get(TransitionKey.OBSERVATION, {}).get(OBS_STATE) is None:
@@ -51,13 +56,21 @@ class CRPrepareStateTokenizerProcessorStep(Pi05PrepareStateTokenizerProcessorSte
                 f"CR needs '{OBS_STATE}' (it is written into the prompt): the dataset or robot has no state; "
                 "map yours to it with --rename_map or record one."
             )
-        tasks = (transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}).get(self.task_key)
+        complementary = transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
+        tasks = complementary.get(self.task_key)
+        if self.default_task and isinstance(tasks, (list, tuple)):
+            tasks = [task if isinstance(task, str) and task.strip() else self.default_task for task in tasks]
+            transition = {**transition, TransitionKey.COMPLEMENTARY_DATA: {**complementary, self.task_key: tasks}}
         if tasks is None or (not isinstance(tasks, str) and any(not isinstance(t, str) or not t.strip() for t in tasks)):
             raise ValueError(
                 f"CR needs a task string per sample under '{self.task_key}' (the language instruction); "
-                f"got {tasks!r}. Pass task=... to the robot/env or set the dataset's tasks."
+                f"got {tasks!r}. Pass task=... to the robot/env, set the dataset's tasks, or, for envs "
+                "that give none, train with --policy.default_task=<instruction> (saved with the processors)."
             )
         return super().__call__(transition)
+
+    def get_config(self) -> dict[str, Any]:
+        return {"max_state_dim": self.max_state_dim, "task_key": self.task_key, "default_task": self.default_task}
 
 
 def make_cr_pre_post_processors(
@@ -78,7 +91,7 @@ def make_cr_pre_post_processors(
         steps.add_batch_dim,
         relative_step,
         steps.normalize,  # before the prompt: the state is discretised from [-1, 1]
-        CRPrepareStateTokenizerProcessorStep(max_state_dim=config.max_state_dim),
+        CRPrepareStateTokenizerProcessorStep(max_state_dim=config.max_state_dim, default_task=config.default_task),
         CRTokenizerProcessorStep(
             tokenizer_name=config.tokenizer_name,
             max_length=config.tokenizer_max_length,

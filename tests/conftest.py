@@ -1,6 +1,7 @@
 import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the Hub is unreachable here: fail at once, not after retries
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for the gym envs
 
 import sys
 from pathlib import Path

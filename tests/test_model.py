@@ -289,3 +289,19 @@ def test_empty_cameras_are_added_as_masked_images():
     assert len(images) == 3 and not img_masks[2].any()
     loss, _ = policy(batch)
     assert torch.isfinite(loss)
+
+
+def test_latent_codes_file_gets_one_line_per_horizon_with_episode_numbers(tmp_path):
+    import json
+
+    path = tmp_path / "eval" / "latent_codes.jsonl"
+    policy = make_policy(n_action_steps=8, latent_codes_file=str(path))
+    batch = tiny_batch(policy.config, batch_size=1)
+    for _ in range(16):
+        policy.select_action(batch)
+    policy.reset()
+    policy.select_action(batch)
+    records = [json.loads(line) for line in path.read_text().splitlines()]
+    assert [(r["episode"], r["call"]) for r in records] == [(0, 0), (0, 1), (1, 0)]
+    assert torch.tensor(records[0]["codes"]).shape == (1, 2, 128)
+    assert torch.allclose(torch.tensor(records[-1]["codes"]), policy.latest_latent_codes, atol=1e-6)

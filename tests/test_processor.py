@@ -60,13 +60,14 @@ def test_quantile_normalisation_maps_q01_q99_to_minus_one_one(tokenizer_dir):
 
 
 def test_save_load_round_trip_with_a_portable_tokenizer_name(tmp_path):
-    config = tiny_config(tokenizer_max_length=32)  # the packaged tokenizer
+    config = tiny_config(tokenizer_max_length=32, default_task="push the T")  # the packaged tokenizer
     preprocessor, postprocessor = make_cr_pre_post_processors(config, stats())
     preprocessor.save_pretrained(tmp_path)
     postprocessor.save_pretrained(tmp_path)
     saved = (tmp_path / "policy_preprocessor.json").read_text()
     assert '"tokenizer_name": "lerobot_policy_cr:tiny_tokenizer"' in saved
     assert str(tmp_path) not in saved and "site-packages" not in saved
+    assert '"default_task": "push the T"' in saved
     loaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
     batch = raw_batch()
     a, b = preprocessor(dict(batch)), loaded(dict(batch))
@@ -108,3 +109,14 @@ def test_packaged_tokenizer_covers_the_state_digits_and_unseen_words():
     assert all(len(tokenizer(f" {n}", add_special_tokens=False)["input_ids"]) == 1 for n in range(256))
     ids = tokenizer("Task: grab the zebra-striped thingamajig, State: 7 255;\nAction: ")["input_ids"]
     assert tokenizer.unk_token_id not in ids
+
+
+def test_default_task_stands_in_for_an_empty_instruction(tokenizer_dir):
+    config = tiny_config(tokenizer_name=str(tokenizer_dir), tokenizer_max_length=48, default_task="push the T")
+    preprocessor, _ = make_cr_pre_post_processors(config, stats())
+    batch = raw_batch()
+    batch["task"] = ["", "press the button"]
+    tokens = preprocessor(batch)["observation.language.tokens"]
+    decode = preprocessor.steps[-2].input_tokenizer.decode
+    assert decode(tokens[0], skip_special_tokens=True).startswith("Task: push the T, State: ")
+    assert decode(tokens[1], skip_special_tokens=True).startswith("Task: press the button, State: ")

@@ -2,47 +2,27 @@
 
 import re
 import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 from safetensors.torch import load_file
 
-LEROBOT_TRAIN = str(Path(sys.executable).with_name("lerobot-train"))
+from tiny import run_cli, tiny_train_flags
+
 pytestmark = pytest.mark.slow
-
-
-def train(*args, cwd):
-    result = subprocess.run([LEROBOT_TRAIN, *args], capture_output=True, text=True, cwd=cwd, timeout=900)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    return result.stdout + result.stderr
 
 
 def test_lerobot_train_logs_cr_losses_saves_the_teacher_and_resumes(tiny_dataset, tokenizer_dir, tmp_path):
     repo_id, root = tiny_dataset
     output = tmp_path / "run"
-    log = train(
-        "--policy.type=cr",
-        "--policy.paligemma_variant=gemma_tiny",
-        "--policy.action_expert_variant=gemma_tiny",
+    log = run_cli(
+        "lerobot-train",
+        *tiny_train_flags(repo_id, root, output, steps=6),
         f"--policy.tokenizer_name={tokenizer_dir}",
-        "--policy.image_resolution=[32,32]",
-        "--policy.tokenizer_max_length=48",
         "--policy.thought_curriculum_steps=[0,4]",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        "--wandb.enable=false",
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        "--steps=6",
-        "--batch_size=4",
-        "--num_workers=0",
         "--log_freq=1",
         "--save_freq=3",
         "--seed=7",
-        f"--output_dir={output}",
         cwd=tmp_path,
     )
     for part in ("fm", "wae_rec", "mmd", "verify", "active_slots", "z_mean", "z_std"):
@@ -61,7 +41,7 @@ def test_lerobot_train_logs_cr_losses_saves_the_teacher_and_resumes(tiny_dataset
     (resumed / "checkpoints" / "last").unlink()  # it pointed at the removed 000006
     config = resumed / "checkpoints" / "000003" / "pretrained_model" / "train_config.json"
     config.write_text(config.read_text().replace(str(output), str(resumed)))
-    log = train("--resume=true", f"--config_path={config}", cwd=tmp_path)
+    log = run_cli("lerobot-train", "--resume=true", f"--config_path={config}", cwd=tmp_path)
     assert re.findall(r"active_slots:([0-9.]+)", log) == ["2.000", "2.000", "2.000"]
     again = resumed / "checkpoints" / "000006" / "pretrained_model"
     assert int(load_file(again / "model.safetensors")["training_step"]) == 6

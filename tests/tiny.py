@@ -1,5 +1,9 @@
 """Shared builders for the tests: a tiny CR config and a batch as the CR preprocessor makes it."""
 
+import subprocess
+import sys
+from pathlib import Path
+
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
@@ -47,3 +51,31 @@ def tiny_batch(config: CRConfig, batch_size: int = 2, seed: int = 0) -> dict:
 def model_inputs(policy, batch):
     images, img_masks = policy._preprocess_images(batch)
     return images, img_masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+
+
+def run_cli(name: str, *args: str, cwd, expect_success: bool = True) -> str:
+    """Run a LeRobot console script of this venv (lerobot-train, lerobot-eval); return its output."""
+    command = [str(Path(sys.executable).with_name(name)), *args]
+    result = subprocess.run(command, capture_output=True, text=True, cwd=cwd, timeout=900)
+    if expect_success:
+        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result.stdout + result.stderr
+
+
+def tiny_train_flags(dataset_repo_id, dataset_root, output_dir, steps: int) -> list[str]:
+    return [
+        "--policy.type=cr",
+        "--policy.paligemma_variant=gemma_tiny",
+        "--policy.action_expert_variant=gemma_tiny",
+        "--policy.image_resolution=[32,32]",
+        "--policy.tokenizer_max_length=48",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--wandb.enable=false",
+        f"--dataset.repo_id={dataset_repo_id}",
+        f"--dataset.root={dataset_root}",
+        f"--steps={steps}",
+        "--batch_size=4",
+        "--num_workers=0",
+        f"--output_dir={output_dir}",
+    ]

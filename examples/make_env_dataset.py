@@ -1,0 +1,69 @@
+"""Record a small LeRobotDataset from a LeRobot gym env, so its features match what lerobot-eval feeds.
+
+Random-action rollouts of `pusht` (observation.image at --image-size, state 2, action 2) or
+`aloha` (observation.images.top 480x640, state 14, action 14), converted with LeRobot's own
+`preprocess_observation`. The data only has to have the env's schema: it is for checking the
+train -> checkpoint -> lerobot-eval path, not for learning the task.
+
+    MUJOCO_GL=egl python examples/make_env_dataset.py --env pusht --root outputs/pusht_dataset
+"""
+
+import argparse
+import shutil
+from pathlib import Path
+
+import numpy as np
+from lerobot.datasets import LeRobotDataset
+from lerobot.envs.factory import make_env, make_env_config
+from lerobot.envs.utils import preprocess_observation
+
+# pusht names no task; CR trains with this one and keeps it as its `default_task` for lerobot-eval.
+TASKS = {"pusht": "push the T-shaped block onto the target", "aloha": "insertion"}
+
+
+def make_dataset(env_type: str, root: str | Path, episodes: int = 2, steps: int = 10, image_size: int = 96, seed: int = 0):
+    root = Path(root)
+    if root.exists():
+        shutil.rmtree(root)
+    size = dict(observation_height=image_size, observation_width=image_size) if env_type == "pusht" else {}
+    env_config = make_env_config(env_type, **size)
+    env = next(iter(next(iter(make_env(env_config, n_envs=1).values())).values()))
+    observation, _ = env.reset(seed=seed)
+    first = preprocess_observation(observation)
+    features = {
+        key: (
+            {"dtype": "image", "shape": tuple(value.shape[2:]) + (3,), "names": ["height", "width", "channel"]}
+            if value.ndim == 4
+            else {"dtype": "float32", "shape": (value.shape[1],), "names": [f"state_{i}" for i in range(value.shape[1])]}
+        )
+        for key, value in first.items()
+    }
+    action_dim = env.action_space.shape[-1]
+    features["action"] = {"dtype": "float32", "shape": (action_dim,), "names": [f"action_{i}" for i in range(action_dim)]}
+    dataset = LeRobotDataset.create(f"local/{env_type}_random", fps=env_config.fps, features=features, root=root, use_videos=False)
+    for episode in range(episodes):
+        observation, _ = env.reset(seed=seed + episode)
+        for _ in range(steps):
+            action = env.action_space.sample()
+            frame = {
+                key: (value[0].permute(1, 2, 0).mul(255).round().byte().numpy() if value.ndim == 4 else value[0].numpy())
+                for key, value in preprocess_observation(observation).items()
+            }
+            dataset.add_frame({**frame, "action": action[0].astype(np.float32), "task": TASKS[env_type]})
+            observation, *_ = env.step(action)
+        dataset.save_episode()
+    env.close()
+    dataset.finalize()
+    return dataset
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", choices=sorted(TASKS), default="pusht")
+    parser.add_argument("--root", required=True)
+    parser.add_argument("--episodes", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--image-size", type=int, default=96, help="pusht only; aloha renders 480x640")
+    args = parser.parse_args()
+    dataset = make_dataset(args.env, args.root, args.episodes, args.steps, args.image_size)
+    print(f"wrote {dataset.meta.total_episodes} episodes, {dataset.meta.total_frames} frames to {args.root}")
