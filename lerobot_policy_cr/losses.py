@@ -80,12 +80,14 @@ def gather_from_all_ranks(x: Tensor) -> Tensor:
     return torch.cat([part[: int(n)] for part, n in zip(gathered, sizes, strict=True)])
 
 
-def global_imq_mmd(z: Tensor, scales: tuple[float, ...]) -> Tensor:
+def global_imq_mmd(z: Tensor, prior: Tensor, scales: tuple[float, ...]) -> Tensor:
     """IMQ-MMD of z (n, d_z) to N(0, I) on one global batch (paper, "Distributed WAE-MMD").
 
-    Each rank draws as many prior samples as it has codes; codes and samples of all ranks
-    are gathered before the kernel sums, so the loss is that of the concatenated batch.
-    Returns a scalar, the same on every rank.
+    Each rank brings its codes z and as many prior samples (n, d_z) ~ N(0, I); codes and
+    samples of all ranks are gathered before the kernel sums, so the loss is that of the
+    concatenated batch. Returns a scalar, the same on every rank (0 for a global batch of 1).
     """
-    prior = torch.randn_like(z)
-    return imq_mmd(gather_from_all_ranks(z), gather_from_all_ranks(prior), scales)
+    z, prior = gather_from_all_ranks(z), gather_from_all_ranks(prior)
+    if z.shape[0] < 2:
+        return z.sum() * 0.0
+    return imq_mmd(z, prior, scales)

@@ -21,6 +21,7 @@ from pathlib import Path
 from tempfile import TemporaryDirectory
 
 import torch
+import torch.distributed as dist
 from huggingface_hub import hf_hub_download, save_torch_state_dict
 from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
 from lerobot.policies.common.flow_matching import euler_integrate
@@ -39,8 +40,10 @@ from .thoughts import ThoughtInterface
 
 STUDENT_FILE = "model.safetensors"
 TEACHER_FILE = "teacher.safetensors"
-# Keys a π0.5 checkpoint cannot have: the thought interface and the curriculum's step counter.
-CR_ONLY_KEYS = ("model.thoughts.", "training_step")
+# Keys a π0.5 checkpoint cannot have: the thought interface, the curriculum's step counter and
+# the training noise stream.
+POLICY_BUFFERS = ("training_step", "rng_state")
+CR_ONLY_KEYS = ("model.thoughts.", *POLICY_BUFFERS)
 
 
 def action_block_starts(horizon: int, chunk_len: int, chunk_causal: bool) -> Tensor:
@@ -275,6 +278,8 @@ class CRPolicy(PI05Policy):
         self.init_rtc_processor()
         self.model = CRModel(config, rtc_processor=self.rtc_processor)
         self.register_buffer("training_step", torch.zeros((), dtype=torch.long))
+        seed = int(torch.randint(0, 2**62, ()))  # from the run's seed (lerobot-train seeds first)
+        self.register_buffer("rng_state", torch.Generator().manual_seed(seed).get_state())
         self.teacher = None
         if config.verification_enabled:
             self.teacher = copy.deepcopy(self.model).requires_grad_(False)
@@ -303,6 +308,26 @@ class CRPolicy(PI05Policy):
         if self.teacher is not None:
             teacher, student = list(self.teacher.parameters()), list(self.model.parameters())
             torch._foreach_lerp_(teacher, student, 1.0 - self.config.ema_decay)
+
+    def _draw_training_noise(self, batch_size: int, num_slots: int, device) -> tuple[Tensor, Tensor, Tensor]:
+        """eps (B, H, max_action_dim) ~ N(0, I), t (B,) ~ π0.5's Beta time, prior (B * N, d_z) ~ N(0, I).
+
+        Drawn from the policy's own RNG stream (`rng_state`, saved in checkpoints), so a resumed
+        run draws exactly what the uninterrupted run would, whatever else consumed the global
+        RNG (LeRobot's dataloader draws from it when it restarts). The stream is shared by all
+        ranks and advanced once per step; each rank then draws with its own offset.
+        """
+        rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+        with torch.random.fork_rng(devices=[]):
+            torch.set_rng_state(self.rng_state.cpu())
+            step_seed = int(torch.randint(0, 2**62, ()))
+            self.rng_state.copy_(torch.get_rng_state())
+            torch.manual_seed(step_seed + rank)
+            shape = (batch_size, self.config.chunk_size, self.config.max_action_dim)
+            noise = self.model.sample_noise(shape, "cpu")
+            time = self.model.sample_time(batch_size, "cpu")
+            prior = torch.randn(batch_size * num_slots, self.config.latent_dim)
+        return noise.to(device), time.to(device), prior.to(device)
 
     def _language(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         if OBS_LANGUAGE_TOKENS not in batch:
@@ -333,20 +358,20 @@ class CRPolicy(PI05Policy):
         images, img_masks = self._preprocess_images(batch)
         tokens, masks = self._language(batch)
         actions = self.prepare_action(batch)
-        noise = self.model.sample_noise(actions.shape, actions.device)
-        time = self.model.sample_time(actions.shape[0], actions.device)
+        num_slots = self.active_thought_slots
+        noise, time, prior = self._draw_training_noise(actions.shape[0], num_slots, actions.device)
         t = time[:, None, None]
         x_t = t * noise + (1 - t) * actions  # x_t = (1 - t) a + t eps
         u_t = (noise - actions)[..., : self.config.output_features[ACTION].shape[0]]  # u_t = eps - a
         valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(u_t[..., 0], dtype=torch.bool)
 
-        velocity, thoughts = self.model(images, img_masks, tokens, masks, x_t, time, self.active_thought_slots)
+        velocity, thoughts = self.model(images, img_masks, tokens, masks, x_t, time, num_slots)
         losses = {"fm": masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)}
         zero = torch.zeros_like(losses["fm"])
         if self.config.wae_enabled:
             losses["wae_rec"] = zero if thoughts is None else reconstruction_loss(thoughts.tau, thoughts.tau_hat)
             losses["mmd"] = (
-                zero if thoughts is None else global_imq_mmd(thoughts.code.flatten(0, 1), self.config.imq_scales).expand_as(zero)
+                zero if thoughts is None else global_imq_mmd(thoughts.code.flatten(0, 1), prior, self.config.imq_scales).expand_as(zero)
             )
         if self.teacher is not None:
             losses["verify"] = zero if thoughts is None else self._verify_loss(images, img_masks, tokens, masks, thoughts.code, x_t, time, u_t, valid)
@@ -445,7 +470,7 @@ class CRPolicy(PI05Policy):
         student_file = _checkpoint_file(pretrained_name_or_path, STUDENT_FILE, hub_kwargs, required=True)
         state = load_file(student_file)
         state = policy._fix_pytorch_state_dict_keys(state, config)  # π0.5's key fixes
-        state = {k if k.startswith(("model.", "training_step")) else f"model.{k}": v for k, v in state.items()}
+        state = {k if k.startswith(("model.", *POLICY_BUFFERS)) else f"model.{k}": v for k, v in state.items()}
         from_pi05 = not any(k.startswith(CR_ONLY_KEYS) for k in state)
         missing = load_state_dict_strictly(policy, state, allowed_missing=CR_ONLY_KEYS if from_pi05 else (), exclude=("teacher.",))
         if missing:

@@ -61,7 +61,7 @@ def _distributed_worker(rank, world, init_file, results):
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
     z = _rank_codes(rank).requires_grad_(True)
     torch.manual_seed(_prior_seed(rank))
-    mmd = global_imq_mmd(z, (0.5, 1.0, 2.0))
+    mmd = global_imq_mmd(z, torch.randn_like(z), (0.5, 1.0, 2.0))
     mmd.backward()
     results[rank] = (mmd.item(), (z.grad / world).tolist())  # DDP averages over ranks
     dist.destroy_process_group()

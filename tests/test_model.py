@@ -202,9 +202,9 @@ def test_each_ablation_builds_trains_and_removes_exactly_its_parts(switch, remov
 def test_reduction_none_gives_per_sample_losses_with_the_same_mean():
     policy = make_policy()
     batch = tiny_batch(policy.config, batch_size=3)
-    torch.manual_seed(1)
+    stream = policy.rng_state.clone()  # the policy's own noise stream
     mean, _ = policy(batch)
-    torch.manual_seed(1)
+    policy.rng_state.copy_(stream)
     per_sample, info = policy(batch, reduction="none")
     assert per_sample.shape == (3,)
     assert per_sample.mean().item() == pytest.approx(mean.item(), rel=1e-5)
@@ -218,9 +218,9 @@ def test_padded_action_steps_do_not_enter_the_losses():
     batch["action_is_pad"][:, 12:] = True  # the last chunk: earlier chunks never attend to it
     changed = {**batch, "action": batch["action"].clone()}
     changed["action"][:, 12:] = 100.0
-    torch.manual_seed(3)
+    stream = policy.rng_state.clone()
     a, _ = policy.compute_losses(batch)
-    torch.manual_seed(3)
+    policy.rng_state.copy_(stream)
     b, _ = policy.compute_losses(changed)
     for name in ("fm", "verify"):
         assert torch.allclose(a[name], b[name])
@@ -305,3 +305,15 @@ def test_latent_codes_file_gets_one_line_per_horizon_with_episode_numbers(tmp_pa
     assert [(r["episode"], r["call"]) for r in records] == [(0, 0), (0, 1), (1, 0)]
     assert torch.tensor(records[0]["codes"]).shape == (1, 2, 128)
     assert torch.allclose(torch.tensor(records[-1]["codes"]), policy.latest_latent_codes, atol=1e-6)
+
+
+def test_training_noise_comes_from_the_policys_own_stream():
+    policy = make_policy()
+    batch = tiny_batch(policy.config)
+    stream = policy.rng_state.clone()
+    first, _ = policy.compute_losses(batch)
+    policy.rng_state.copy_(stream)
+    torch.rand(1000)  # e.g. LeRobot's dataloader restarting draws from the global RNG
+    again, _ = policy.compute_losses(batch)
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    assert not torch.equal(policy.rng_state, stream)  # the stream advanced
