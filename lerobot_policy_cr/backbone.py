@@ -12,21 +12,29 @@ from lerobot.policies.pi_gemma import PaliGemmaForConditionalGenerationWithPiGem
 from torch import nn
 from transformers.models.auto import CONFIG_MAPPING
 
-TINY_VARIANT = "gemma_tiny"
-TINY_VOCAB_SIZE = 1024
+TINY_VOCAB_SIZE = 1024  # the small sizes use the packaged tokenizer's vocabulary
 
-# π0.5's layer code reshapes attention with 8 heads and needs equal depth, head_dim and kv
-# heads in the VLM and the expert, so the tiny size only shrinks widths.
-_TINY = GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=8)
-GEMMA_VARIANTS = ("gemma_2b", "gemma_300m", TINY_VARIANT)
-
-# SigLIP-So400m/14 as π0.5 configures it, and a one-layer SigLIP for the tiny size.
+# SigLIP-So400m/14 as π0.5 configures it for the π0.5 sizes.
 _SO400M = dict(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27, num_attention_heads=16, patch_size=14)
-_TINY_SIGLIP = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, patch_size=16)
+# π0.5's layer code reshapes attention with 8 heads and needs equal depth, head_dim and kv
+# heads in the VLM and the expert, so the small sizes only shrink widths and depth (one
+# variant name serves both). gemma_tiny is the test size; gemma_bench keeps π0.5's token
+# counts (patch 14: 256 tokens per 224-px camera) at widths a 2-core CPU runs in seconds.
+SMALL_VARIANTS = {
+    "gemma_tiny": (
+        GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=8),
+        dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, patch_size=16),
+    ),
+    "gemma_bench": (
+        GemmaConfig(width=128, depth=4, mlp_dim=256, num_heads=8, num_kv_heads=1, head_dim=16),
+        dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4, patch_size=14),
+    ),
+}
+GEMMA_VARIANTS = ("gemma_2b", "gemma_300m", *SMALL_VARIANTS)
 
 
 def gemma_config(variant: str) -> GemmaConfig:
-    return _TINY if variant == TINY_VARIANT else get_gemma_config(variant)
+    return SMALL_VARIANTS[variant][0] if variant in SMALL_VARIANTS else get_gemma_config(variant)
 
 
 class CRPaliGemmaWithExpert(PaliGemmaWithExpertModel):
@@ -52,7 +60,7 @@ class CRPaliGemmaWithExpert(PaliGemmaWithExpertModel):
                 f"{action_expert_variant!r} differ in {shared}: π0.5's joint attention needs them equal "
                 "(use gemma_tiny for both, or the π0.5 sizes gemma_2b + gemma_300m)"
             )
-        vision = _TINY_SIGLIP if paligemma_variant == TINY_VARIANT else _SO400M
+        vision = SMALL_VARIANTS[paligemma_variant][1] if paligemma_variant in SMALL_VARIANTS else _SO400M
         if image_size % vision["patch_size"]:
             raise ValueError(
                 f"policy.image_resolution={image_size} is not a multiple of the vision patch size "

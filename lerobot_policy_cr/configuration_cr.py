@@ -10,7 +10,7 @@ from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from .backbone import GEMMA_VARIANTS, TINY_VARIANT, TINY_VOCAB_SIZE
+from .backbone import GEMMA_VARIANTS, SMALL_VARIANTS, TINY_VOCAB_SIZE
 from .tiny_tokenizer import PACKAGED_TOKENIZER
 
 PALIGEMMA_VOCAB_SIZE = 257152
@@ -56,7 +56,7 @@ class CRConfig(PI05Config):
     # (e.g. next to lerobot-eval's outputs) for the diagnostics.
     latent_codes_file: str | None = None
 
-    # None: PaliGemma's tokenizer and vocabulary, or the packaged tiny tokenizer for gemma_tiny.
+    # None: PaliGemma's tokenizer and vocabulary, or the packaged tiny one for the small sizes.
     tokenizer_name: str | None = None
     vocab_size: int | None = None
 
@@ -99,11 +99,11 @@ class CRConfig(PI05Config):
                 f"policy.thought_curriculum_steps={self.thought_curriculum_steps} must be (start, end) "
                 "with 0 <= start <= end"
             )
-        tiny = self.paligemma_variant == TINY_VARIANT
+        small = self.paligemma_variant in SMALL_VARIANTS
         if self.tokenizer_name is None:
-            self.tokenizer_name = PACKAGED_TOKENIZER if tiny else PALIGEMMA_TOKENIZER
+            self.tokenizer_name = PACKAGED_TOKENIZER if small else PALIGEMMA_TOKENIZER
         if self.vocab_size is None:
-            self.vocab_size = TINY_VOCAB_SIZE if tiny else PALIGEMMA_VOCAB_SIZE
+            self.vocab_size = TINY_VOCAB_SIZE if small else PALIGEMMA_VOCAB_SIZE
 
     @property
     def num_action_chunks(self) -> int:

@@ -1,0 +1,285 @@
+"""CR's cost over π0.5, measured side by side in one run, on one device, at the same dims.
+
+    python benchmarks/benchmark_cr.py                     # tiny + bench on CPU, with the scaling grid
+    python benchmarks/benchmark_cr.py --sizes full        # π0.5 sizes in bf16 on a GPU
+
+Figures (median over --repeats after --warmup): `infer_s`, `predict_action_chunk` at batch 1
+with 3 cameras and 10 Euler steps; `train_s`, forward + backward + AdamW step (+ `update()` for
+CR), batch 4 on CPU / 8 on GPU; `peak_mib`, CUDA max_memory_allocated on GPU, the peak RSS
+of a fresh process doing the same training steps on CPU. Ratios are CR / π0.5.
+
+The π0.5 baseline is LeRobot's own code: `PI05Pytorch.forward` (its joint training pass) and
+`PI05Pytorch.sample_actions`. At the π0.5 sizes it is a `PI05Pytorch`; the small sizes are
+not known to `get_gemma_config`, so there the same two methods run on a `CRModel` built with
+use_thoughts=false and use_chunk_causal_mask=false, whose modules are exactly π0.5's (the
+tests check key and shape parity at the π0.5 sizes).
+Writes the table to stdout and everything to --output (JSON).
+"""
+
+import argparse
+import json
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
+from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
+
+from lerobot_policy_cr import CRConfig
+from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy
+
+SIZES = {  # variant, image px, prompt tokens
+    "tiny": ("gemma_tiny", 32, 48),
+    "bench": ("gemma_bench", 224, 200),
+    "full": ("gemma_2b", 224, 200),
+}
+STATE_DIM, ACTION_DIM = 8, 7
+MODELS = ("pi05", "cr", "cr_no_verify")
+
+
+def cr_config(size: str, cameras: int = 3, horizon: int = 16, slots: int = 2, **overrides) -> CRConfig:
+    variant, pixels, tokens = SIZES[size]
+    full = size == "full"
+    settings = dict(
+        paligemma_variant=variant,
+        action_expert_variant="gemma_300m" if full else variant,
+        dtype="bfloat16" if full else "float32",
+        device="cuda" if full else "cpu",
+        image_resolution=(pixels, pixels),
+        tokenizer_max_length=tokens,
+        chunk_size=horizon,
+        n_action_steps=horizon,
+        action_chunk_len=4 if horizon % 4 == 0 else 5,  # H = 50: K = 10 chunks of 5
+        num_thought_slots=max(slots, 1),
+        use_thoughts=slots > 0,
+        thought_curriculum_steps=(0, 0),
+        input_features={
+            **{f"observation.images.cam{i}": PolicyFeature(FeatureType.VISUAL, (3, pixels, pixels)) for i in range(cameras)},
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+        },
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+    )
+    settings.update(overrides)
+    return CRConfig(**settings)
+
+
+class Pi05Baseline:
+    """π0.5's training pass and sampler (LeRobot's code) at the size of `config`."""
+
+    def __init__(self, config: CRConfig):
+        self.config = config  # with `parameters`, what PI05Policy._preprocess_images reads
+        if config.paligemma_variant == "gemma_2b":
+            pi05 = PI05Config(chunk_size=config.chunk_size, n_action_steps=config.chunk_size, dtype=config.dtype)
+            self.model = PI05Pytorch(pi05)
+        else:
+            self.model = CRModel(CRConfig(**{**vars(config), "use_thoughts": False, "use_chunk_causal_mask": False}))
+        self.model.to(config.device)
+        self.optimizer = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=1e-5)
+
+    def train_step(self, inputs, actions):
+        noise = self.model.sample_noise(actions.shape, actions.device)
+        time_ = self.model.sample_time(actions.shape[0], actions.device)
+        losses = PI05Pytorch.forward(self.model, *inputs, actions, noise, time_)
+        losses[..., :ACTION_DIM].mean().backward()
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+
+    @torch.no_grad()
+    def infer(self, inputs):
+        return PI05Pytorch.sample_actions(self.model, *inputs)
+
+    def parameters(self):
+        return self.model.parameters()
+
+
+class CRRunner:
+    def __init__(self, config: CRConfig):
+        self.policy = CRPolicy(config)
+        self.optimizer = torch.optim.AdamW([p for p in self.policy.get_optim_params() if p.requires_grad], lr=1e-5)
+
+    def train_step(self, batch):
+        self.policy.train()
+        loss, _ = self.policy(batch)
+        loss.backward()
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.policy.update()
+
+    def infer(self, batch):
+        return self.policy.predict_action_chunk(batch)
+
+
+def make_batch(config: CRConfig, batch_size: int) -> dict:
+    device = config.device
+    pixels = config.image_resolution[0]
+    batch = {key: torch.rand(batch_size, 3, pixels, pixels, device=device) for key in config.image_features}
+    length = config.tokenizer_max_length
+    return batch | {
+        "observation.state": torch.rand(batch_size, STATE_DIM, device=device),
+        "observation.language.tokens": torch.randint(4, 800, (batch_size, length), device=device),
+        "observation.language.attention_mask": torch.ones(batch_size, length, dtype=torch.bool, device=device),
+        "action": torch.randn(batch_size, config.chunk_size, ACTION_DIM, device=device),
+        "action_is_pad": torch.zeros(batch_size, config.chunk_size, dtype=torch.bool, device=device),
+    }
+
+
+def build(model: str, config: CRConfig):
+    if model == "pi05":
+        return Pi05Baseline(config)
+    return CRRunner(CRConfig(**{**vars(config), "use_self_verification": model == "cr"}))
+
+
+def _sync(device):
+    if device == "cuda":
+        torch.cuda.synchronize()
+
+
+def median_seconds(fn, warmup: int, repeats: int, device: str) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def steps(model: str, runner, config: CRConfig, train_batch: int):
+    """The two timed closures of one model: a training step and one inference call."""
+    train = make_batch(config, train_batch)
+    infer = make_batch(config, 1)
+    if model == "pi05":
+
+        def to_inputs(b):  # π0.5's own image preprocessing, as PI05Policy runs it
+            images, masks = PI05Policy._preprocess_images(runner, b)
+            return images, masks, b["observation.language.tokens"], b["observation.language.attention_mask"]
+
+        train_inputs, infer_inputs = to_inputs(train), to_inputs(infer)
+        actions = runner.model.action_in_proj.weight.new_zeros(train_batch, config.chunk_size, config.max_action_dim)
+        actions[..., :ACTION_DIM] = train["action"]
+        return (lambda: runner.train_step(train_inputs, actions)), (lambda: runner.infer(infer_inputs))
+    return (lambda: runner.train_step(train)), (lambda: runner.infer(infer))
+
+
+def measure(model: str, config: CRConfig, args, memory: bool) -> dict:
+    train_batch = 8 if config.device == "cuda" else 4
+    if config.device == "cuda":
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats()
+    runner = build(model, config)
+    train, infer = steps(model, runner, config, train_batch)
+    result = {
+        "infer_s": median_seconds(infer, args.warmup, args.repeats, config.device),
+        "train_s": median_seconds(train, args.warmup, args.train_repeats, config.device),
+    }
+    if memory and config.device == "cuda":
+        result["peak_mib"] = torch.cuda.max_memory_allocated() / 2**20
+    del runner
+    return result
+
+
+def cpu_peak_rss(model: str, size: str, args) -> float:
+    """Peak RSS (MiB) of a fresh process that builds `model` and runs training steps."""
+    probe = json.dumps({"model": model, "size": size, "steps": args.warmup + args.train_repeats})
+    out = subprocess.run([sys.executable, __file__, "--rss-probe", probe], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])["peak_mib"]
+
+
+def rss_probe(spec: dict) -> None:
+    config = cr_config(spec["size"])
+    runner = build(spec["model"], config)
+    train, _ = steps(spec["model"], runner, config, 4)
+    for _ in range(spec["steps"]):
+        train()
+    print(json.dumps({"peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def weights_mib(config: CRConfig) -> float:
+    """One copy of the student's weights in the teacher's dtype: the teacher's allowance."""
+    with torch.device("meta"):
+        model = CRModel(config)
+    unique = {id(p): p for p in model.parameters()}
+    return sum(p.numel() * p.element_size() for p in unique.values()) / 2**20
+
+
+def main_table(size: str, args) -> dict:
+    config = cr_config(size)
+    rows = {model: measure(model, config, args, memory=True) for model in MODELS}
+    if config.device == "cpu":
+        for model in MODELS:
+            rows[model]["peak_mib"] = cpu_peak_rss(model, size, args)
+    allowance = weights_mib(config)
+    base = rows["pi05"]
+    ratios = {
+        f"{model}/pi05": {k: rows[model][k] / base[k] for k in ("infer_s", "train_s", "peak_mib")} for model in MODELS[1:]
+    }
+    return {"rows": rows, "ratios": ratios, "teacher_weights_mib": allowance,
+            "memory_goal_met": rows["cr"]["peak_mib"] <= base["peak_mib"] + allowance}  # fmt: skip
+
+
+def scaling(size: str, args) -> list[dict]:
+    quick = argparse.Namespace(warmup=1, repeats=max(2, args.repeats // 2), train_repeats=2)
+    grid = [dict(slots=n) for n in (0, 1, 2, 4)]
+    grid += [dict(horizon=h) for h in (32, 50)] + [dict(cameras=c) for c in (1, 2)]
+    out = []
+    for point in grid:
+        config = cr_config(size, **point)
+        cr = measure("cr", config, quick, memory=False)
+        pi05 = measure("pi05", cr_config(size, **{k: v for k, v in point.items() if k != "slots"}), quick, memory=False)
+        out.append({"point": point, "cr": cr, "pi05": pi05, "infer_ratio": cr["infer_s"] / pi05["infer_s"],
+                    "train_ratio": cr["train_s"] / pi05["train_s"]})  # fmt: skip
+        print(f"  scaling {point}: infer {out[-1]['infer_ratio']:.3f}x  train {out[-1]['train_ratio']:.3f}x", flush=True)
+    return out
+
+
+def print_table(size: str, table: dict) -> None:
+    print(f"\n{size}: {'model':<14}{'infer_s':>10}{'train_s':>10}{'peak_mib':>10}")
+    for model, row in table["rows"].items():
+        print(f"{'':<{len(size) + 2}}{model:<14}{row['infer_s']:>10.4f}{row['train_s']:>10.4f}{row['peak_mib']:>10.0f}")
+    for name, ratio in table["ratios"].items():
+        print(f"{'':<{len(size) + 2}}{name:<14}{ratio['infer_s']:>10.3f}{ratio['train_s']:>10.3f}{ratio['peak_mib']:>10.3f}")
+    print(f"{'':<{len(size) + 2}}memory goal (cr <= pi05 + {table['teacher_weights_mib']:.0f} MiB of teacher weights): "
+          f"{'met' if table['memory_goal_met'] else 'NOT met'}")  # fmt: skip
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", nargs="+", default=["tiny", "bench"], choices=sorted(SIZES))
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--train-repeats", type=int, default=3)
+    parser.add_argument("--no-scaling", action="store_true", help="skip the N_tau / H / camera grid")
+    parser.add_argument("--output", default=str(Path(__file__).with_name("results.json")))
+    parser.add_argument("--rss-probe", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.rss_probe:
+        return rss_probe(json.loads(args.rss_probe))
+    torch.manual_seed(0)
+    device = "cuda" if "full" in args.sizes else "cpu"
+    report = {
+        "command": "python benchmarks/" + " ".join([Path(__file__).name, *sys.argv[1:]]),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
+                    "device": torch.cuda.get_device_name() if device == "cuda" else "cpu", "torch": torch.__version__},
+        "sizes": {},
+    }  # fmt: skip
+    for size in args.sizes:
+        table = main_table(size, args)
+        print_table(size, table)
+        if size != "tiny" and not args.no_scaling:
+            table["scaling"] = scaling(size, args)
+        report["sizes"][size] = table
+    Path(args.output).write_text(json.dumps(report, indent=2))
+    print(f"\nwrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
