@@ -18,8 +18,8 @@ Writes the table to stdout and everything to --output (JSON).
 
 import argparse
 import json
+import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -140,17 +140,22 @@ def _sync(device):
         torch.cuda.synchronize()
 
 
-def median_seconds(fn, warmup: int, repeats: int, device: str) -> float:
+def interleaved_medians(closures: dict, warmup: int, repeats: int, device: str) -> dict[str, float]:
+    """Median seconds of each closure, timed in turns (A B C, B C A, ...) so that drift of a
+    shared 2-core machine hits every model alike."""
     for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        start = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for fn in closures.values():
+            fn()
+    names = list(closures)
+    times = {name: [] for name in names}
+    for r in range(repeats):
+        for name in names[r % len(names) :] + names[: r % len(names)]:
+            _sync(device)
+            start = time.perf_counter()
+            closures[name]()
+            _sync(device)
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(values) for name, values in times.items()}
 
 
 def steps(model: str, runner, config: CRConfig, train_batch: int):
@@ -170,27 +175,35 @@ def steps(model: str, runner, config: CRConfig, train_batch: int):
     return (lambda: runner.train_step(train)), (lambda: runner.infer(infer))
 
 
-def measure(model: str, config: CRConfig, args, memory: bool) -> dict:
-    train_batch = 8 if config.device == "cuda" else 4
-    if config.device == "cuda":
-        torch.cuda.empty_cache()
-        torch.cuda.reset_peak_memory_stats()
-    runner = build(model, config)
-    train, infer = steps(model, runner, config, train_batch)
-    result = {
-        "infer_s": median_seconds(infer, args.warmup, args.repeats, config.device),
-        "train_s": median_seconds(train, args.warmup, args.train_repeats, config.device),
-    }
-    if memory and config.device == "cuda":
-        result["peak_mib"] = torch.cuda.max_memory_allocated() / 2**20
-    del runner
-    return result
+def measure(configs: dict[str, tuple[str, CRConfig]], args) -> dict[str, dict]:
+    """infer_s and train_s of each named (model, config); on a GPU also peak_mib, one model at a time."""
+    device = next(iter(configs.values()))[1].device
+    train_batch = 8 if device == "cuda" else 4
+    if device == "cuda":  # the π0.5 sizes: one model in memory at a time
+        rows = {}
+        for name, (model, config) in configs.items():
+            torch.cuda.empty_cache()
+            torch.cuda.reset_peak_memory_stats()
+            train, infer = steps(model, build(model, config), config, train_batch)
+            rows[name] = {
+                "infer_s": interleaved_medians({name: infer}, args.warmup, args.repeats, device)[name],
+                "train_s": interleaved_medians({name: train}, args.warmup, args.train_repeats, device)[name],
+                "peak_mib": torch.cuda.max_memory_allocated() / 2**20,
+            }
+        return rows
+    closures = {name: steps(model, build(model, config), config, train_batch) for name, (model, config) in configs.items()}
+    infer = interleaved_medians({n: c[1] for n, c in closures.items()}, args.warmup, args.repeats, device)
+    train = interleaved_medians({n: c[0] for n, c in closures.items()}, args.warmup, args.train_repeats, device)
+    return {name: {"infer_s": infer[name], "train_s": train[name]} for name in configs}
 
 
 def cpu_peak_rss(model: str, size: str, args) -> float:
     """Peak RSS (MiB) of a fresh process that builds `model` and runs training steps."""
     probe = json.dumps({"model": model, "size": size, "steps": args.warmup + args.train_repeats})
-    out = subprocess.run([sys.executable, __file__, "--rss-probe", probe], capture_output=True, text=True, check=True)
+    # glibc then maps large blocks and returns them when freed, so RSS follows live memory
+    # (repeatable to 0.1 MiB; with its default arenas the peak varies by +-50 MiB run to run).
+    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_ARENA_MAX": "1"}
+    out = subprocess.run([sys.executable, __file__, "--rss-probe", probe], capture_output=True, text=True, check=True, env=env)
     return json.loads(out.stdout.strip().splitlines()[-1])["peak_mib"]
 
 
@@ -200,7 +213,9 @@ def rss_probe(spec: dict) -> None:
     train, _ = steps(spec["model"], runner, config, 4)
     for _ in range(spec["steps"]):
         train()
-    print(json.dumps({"peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+    # VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the forking parent.
+    peak_kib = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
+    print(json.dumps({"peak_mib": peak_kib / 1024}))
 
 
 def weights_mib(config: CRConfig) -> float:
@@ -213,7 +228,7 @@ def weights_mib(config: CRConfig) -> float:
 
 def main_table(size: str, args) -> dict:
     config = cr_config(size)
-    rows = {model: measure(model, config, args, memory=True) for model in MODELS}
+    rows = measure({model: (model, config) for model in MODELS}, args)
     if config.device == "cpu":
         for model in MODELS:
             rows[model]["peak_mib"] = cpu_peak_rss(model, size, args)
@@ -227,17 +242,17 @@ def main_table(size: str, args) -> dict:
 
 
 def scaling(size: str, args) -> list[dict]:
-    quick = argparse.Namespace(warmup=1, repeats=max(2, args.repeats // 2), train_repeats=2)
+    """CR (full) against π0.5 as N_tau, H and the number of cameras vary around the default."""
+    quick = argparse.Namespace(warmup=1, repeats=args.repeats, train_repeats=args.train_repeats)
     grid = [dict(slots=n) for n in (0, 1, 2, 4)]
     grid += [dict(horizon=h) for h in (32, 50)] + [dict(cameras=c) for c in (1, 2)]
     out = []
     for point in grid:
-        config = cr_config(size, **point)
-        cr = measure("cr", config, quick, memory=False)
-        pi05 = measure("pi05", cr_config(size, **{k: v for k, v in point.items() if k != "slots"}), quick, memory=False)
-        out.append({"point": point, "cr": cr, "pi05": pi05, "infer_ratio": cr["infer_s"] / pi05["infer_s"],
-                    "train_ratio": cr["train_s"] / pi05["train_s"]})  # fmt: skip
-        print(f"  scaling {point}: infer {out[-1]['infer_ratio']:.3f}x  train {out[-1]['train_ratio']:.3f}x", flush=True)
+        baseline = {k: v for k, v in point.items() if k != "slots"}
+        rows = measure({"cr": ("cr", cr_config(size, **point)), "pi05": ("pi05", cr_config(size, **baseline))}, quick)
+        ratios = {f"{k}_ratio": rows["cr"][k] / rows["pi05"][k] for k in ("infer_s", "train_s")}
+        out.append({"point": point, **rows, **ratios})
+        print(f"  {point}: infer {ratios['infer_s_ratio']:.3f}x  train {ratios['train_s_ratio']:.3f}x", flush=True)
     return out
 
 

@@ -260,8 +260,8 @@ class CRModel(PI05Pytorch):
 
 
 class CRPolicy(PI05Policy):
-    """The `cr` policy: a student `CRModel` (`model`), its EMA teacher (`teacher`, training only)
-    and the curriculum's step counter (`training_step`, advanced by `update()`).
+    """The `cr` policy: a student `CRModel` (`model`), its EMA teacher (`teacher`, built when
+    training starts) and the curriculum's step counter (`training_step`, advanced by `update()`).
 
     Inherits π0.5's image preprocessing, action padding, RTC set-up, `select_action` queue and
     `reset`. Checkpoints hold the student in model.safetensors and the teacher in
@@ -280,10 +280,8 @@ class CRPolicy(PI05Policy):
         self.register_buffer("training_step", torch.zeros((), dtype=torch.long))
         seed = int(torch.randint(0, 2**62, ()))  # from the run's seed (lerobot-train seeds first)
         self.register_buffer("rng_state", torch.Generator().manual_seed(seed).get_state())
-        self.teacher = None
-        if config.verification_enabled:
-            self.teacher = copy.deepcopy(self.model).requires_grad_(False)
-            self.teacher.rtc_processor = None
+        self.teacher: CRModel | None = None  # built by the first training forward: see `_ensure_teacher`
+        self._teacher_file: str | None = None
         if config.gradient_checkpointing:
             self.model.gradient_checkpointing_enable()
         if not config.use_thoughts:
@@ -295,6 +293,21 @@ class CRPolicy(PI05Policy):
     # ------------------------------------------------------------------ training
     def get_optim_params(self):
         return self.model.parameters()
+
+    def _ensure_teacher(self) -> CRModel:
+        """The EMA teacher, built when the policy first computes its losses, so that inference
+        (lerobot-eval, the policy server) never holds a second copy of the weights. It starts
+        as the student, or as the checkpoint's teacher.safetensors when resuming."""
+        if self.teacher is None:
+            teacher = copy.deepcopy(self.model).requires_grad_(False)
+            for parameter in teacher.parameters():
+                parameter.grad = None
+            teacher.rtc_processor = None
+            if self._teacher_file is not None:
+                device = str(next(teacher.parameters()).device)
+                load_state_dict_strictly(teacher, load_file(self._teacher_file, device=device))
+            self.teacher = teacher
+        return self.teacher
 
     @property
     def active_thought_slots(self) -> int:
@@ -349,7 +362,7 @@ class CRPolicy(PI05Policy):
         weights = {"fm": 1.0}
         if self.config.wae_enabled:
             weights |= {"wae_rec": self.config.wae_rec_weight, "mmd": self.config.wae_mmd_weight}
-        if self.teacher is not None:
+        if self.config.verification_enabled:
             weights["verify"] = self.config.verify_weight
         return weights
 
@@ -373,7 +386,8 @@ class CRPolicy(PI05Policy):
             losses["mmd"] = (
                 zero if thoughts is None else global_imq_mmd(thoughts.code.flatten(0, 1), prior, self.config.imq_scales).expand_as(zero)
             )
-        if self.teacher is not None:
+        if self.config.verification_enabled:
+            self._ensure_teacher()
             losses["verify"] = zero if thoughts is None else self._verify_loss(images, img_masks, tokens, masks, thoughts.code, x_t, time, u_t, valid)
         return losses, thoughts
 
@@ -459,7 +473,8 @@ class CRPolicy(PI05Policy):
 
         Strict: from a CR checkpoint nothing may be missing; from π0.5 only the CR-only modules
         (`CR_ONLY_KEYS`), which are listed in the log. Any unexpected key is an error. The
-        teacher comes from teacher.safetensors when present, else it starts as the student.
+        teacher is read from teacher.safetensors when the policy trains (resume), else it
+        starts as the loaded student.
         """
         hub_kwargs = {k: kwargs.pop(k) for k in ("revision", "cache_dir", "token", "force_download", "local_files_only") if k in kwargs}
         for unused in ("strict", "proxies", "resume_download"):
@@ -475,12 +490,8 @@ class CRPolicy(PI05Policy):
         missing = load_state_dict_strictly(policy, state, allowed_missing=CR_ONLY_KEYS if from_pi05 else (), exclude=("teacher.",))
         if missing:
             logging.info("Warm start from π0.5 %s: new CR modules %s", pretrained_name_or_path, sorted(missing))
-        if policy.teacher is not None:
-            teacher_file = _checkpoint_file(pretrained_name_or_path, TEACHER_FILE, hub_kwargs, required=False)
-            if teacher_file is None:
-                policy.teacher.load_state_dict(policy.model.state_dict())
-            else:
-                load_state_dict_strictly(policy.teacher, load_file(teacher_file))
+        if config.verification_enabled:  # loaded only if the policy trains (`_ensure_teacher`)
+            policy._teacher_file = _checkpoint_file(pretrained_name_or_path, TEACHER_FILE, hub_kwargs, required=False)
         policy.to(config.device)
         policy.eval()
         return policy

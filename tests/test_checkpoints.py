@@ -31,11 +31,14 @@ def test_save_load_gives_identical_actions_teacher_and_step(tmp_path):
     assert {"config.json", "model.safetensors", "teacher.safetensors"} <= {p.name for p in tmp_path.iterdir()}
     loaded = CRPolicy.from_pretrained(tmp_path)
     assert int(loaded.training_step) == 2
-    for a, b in zip(policy.teacher.state_dict().values(), loaded.teacher.state_dict().values(), strict=True):
-        assert torch.equal(a, b)
+    assert torch.equal(loaded.rng_state, policy.rng_state)
     batch = tiny_batch(policy.config)
     noise = torch.randn(2, 16, 32)
     assert torch.equal(policy.predict_action_chunk(batch, noise=noise), loaded.predict_action_chunk(batch, noise=noise))
+    assert loaded.teacher is None  # read from teacher.safetensors once it trains
+    loaded(batch)
+    for a, b in zip(policy.teacher.state_dict().values(), loaded.teacher.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
 
 
 def test_inference_artefact_without_teacher_loads_and_teacher_starts_as_student(tmp_path):
@@ -43,6 +46,7 @@ def test_inference_artefact_without_teacher_loads_and_teacher_starts_as_student(
     policy.save_pretrained(tmp_path)
     (tmp_path / "teacher.safetensors").unlink()
     loaded = CRPolicy.from_pretrained(tmp_path)
+    loaded(tiny_batch(loaded.config))
     for a, b in zip(loaded.model.state_dict().values(), loaded.teacher.state_dict().values(), strict=True):
         assert torch.equal(a, b)
 
@@ -63,6 +67,7 @@ def test_pi05_checkpoint_warm_starts_student_and_teacher_strictly(tmp_path, capl
     with caplog.at_level("INFO"):
         loaded = CRPolicy.from_pretrained(tmp_path, config=source.config)
     assert "model.thoughts.slot_queries" in caplog.text
+    loaded(tiny_batch(loaded.config))  # the first training forward builds the teacher
     for key, value in state.items():
         assert torch.equal(loaded.state_dict()[key], value)
         assert torch.equal(loaded.teacher.state_dict()[key.removeprefix("model.")], value)

@@ -29,7 +29,7 @@ def test_upload_folder_is_the_inference_artefact_with_a_cr_card(tmp_path):
     weights = load_file(folder / "model.safetensors")
     assert not any(k.startswith("teacher.") for k in weights) and "training_step" in weights
     assert json.loads((folder / "train_config.json").read_text())["policy"]["type"] == "cr"
-    assert CRPolicy.from_pretrained(folder).teacher is not None  # starts as the student
+    assert CRPolicy.from_pretrained(folder).teacher is None  # inference holds no teacher
     card = (folder / "README.md").read_text()
     for text in ("Continuous Reasoning for Vision-Language-Action", "@techreport{wu2026continuous",
                  "| `num_thought_slots` | `2` |", "| `verify_weight` | `0.1` |", "local/cr_tiny_reach",

@@ -142,8 +142,20 @@ def test_verify_loss_reaches_the_student_only_through_z():
     assert not optimised & {id(p) for p in policy.teacher.parameters()}
 
 
+def test_teacher_exists_only_once_the_policy_trains():
+    policy = make_policy()
+    assert policy.teacher is None and not any(k.startswith("teacher.") for k in policy.state_dict())
+    policy.predict_action_chunk(tiny_batch(policy.config))
+    assert policy.teacher is None  # inference never builds it
+    policy(tiny_batch(policy.config))
+    student, teacher = policy.model.state_dict(), policy.teacher.state_dict()
+    assert student.keys() == teacher.keys() and all(torch.equal(student[k], teacher[k]) for k in student)
+    assert all(not p.requires_grad for p in policy.teacher.parameters())
+
+
 def test_one_update_moves_the_teacher_by_exactly_one_minus_gamma_times_the_gap():
     policy = make_policy(ema_decay=0.75)
+    policy(tiny_batch(policy.config))  # builds the teacher
     with torch.no_grad():
         for p in policy.model.parameters():
             p.add_(torch.randn_like(p))
@@ -181,19 +193,20 @@ def _keys(policy):
 )
 def test_each_ablation_builds_trains_and_removes_exactly_its_parts(switch, removed_prefixes, removed_losses):
     full, ablated = make_policy(), make_policy(**{switch: False})
-    expected = {k for k in _keys(full) if not k.startswith(removed_prefixes)}
-    assert _keys(ablated) == expected
     batch = tiny_batch(ablated.config)
-    full_loss, full_info = full(batch)
-    ablated.train()
-    optimizer = torch.optim.AdamW(ablated.get_optim_params(), lr=1e-3)
-    loss, info = ablated(batch)
-    loss.backward()
-    optimizer.step()
-    ablated.update()
-    assert torch.isfinite(loss)
+    infos = []
+    for policy in (full, ablated):
+        policy.train()
+        optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
+        loss, info = policy(batch)
+        loss.backward()
+        optimizer.step()
+        policy.update()
+        assert torch.isfinite(loss)
+        infos.append(info)
+    assert _keys(ablated) == {k for k in _keys(full) if not k.startswith(removed_prefixes)}
     terms = {"fm", "wae_rec", "mmd", "verify"}
-    assert set(info) & terms == (set(full_info) & terms) - removed_losses
+    assert set(infos[1]) & terms == (set(infos[0]) & terms) - removed_losses
     if switch == "use_chunk_causal_mask":
         assert ablated.model._suffix_block_starts.tolist() == [1] + [0] * 15
         assert full.model._suffix_block_starts.tolist() == [1, 0, 0, 0] * 4
