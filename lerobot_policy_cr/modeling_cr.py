@@ -4,7 +4,8 @@ One training step (paper, section "Continuous Reasoning"):
 1. the VLM encodes the prefix (images, language with the discretised state) into a KV cache;
 2. each thought slot i reads the cache with its learned query, giving the raw thought tau_i;
    its code z_i = q_phi(tau_i) is decoded to tau_hat_i = p_psi(z_i), which is written at slot
-   i and committed to the cache, so slot i + 1 attends to slots <= i (`CRModel.think`);
+   i and committed to the cache, so slot i + 1 attends to slots <= i (`CRModel.think`; the
+   prefix and N thoughts take N + 1 VLM passes);
 3. the action expert predicts the flow-matching field over the cache with the chunk-causal
    mask (`CRModel.velocity`);
 4. the EMA teacher encodes the same prefix with its own weights, decodes the student's codes
@@ -164,53 +165,64 @@ class CRModel(PI05Pytorch):
         )
         return hidden, cache
 
-    def encode_prefix(self, images, img_masks, tokens, masks) -> Context:
-        """Images and language through the VLM once; the prefix is bidirectional and never sees thoughts."""
+    def encode_prefix(self, images, img_masks, tokens, masks, query: Tensor | None = None) -> tuple[Context, Tensor | None]:
+        """Images and language through the VLM once; the prefix is bidirectional and never sees
+        thoughts. A slot query (B, 1, D) may ride along as a read: it sees the whole prefix, is
+        left out of the cache, and its final hidden state (B, 1, D) is returned."""
         embs, pad, att = self.embed_prefix(images, img_masks, tokens, masks)
-        _, cache = self._vlm_pass(embs, make_att_2d_masks(pad, att), torch.cumsum(pad, dim=1) - 1, None)
-        return Context(cache=cache, pad=pad)
+        if query is not None:
+            ones = torch.ones_like(pad[:, :1])
+            embs, pad, att = torch.cat([embs, query.to(embs.dtype)], 1), torch.cat([pad, ones], 1), torch.cat([att, ones], 1)
+        hidden, cache = self._vlm_pass(embs, make_att_2d_masks(pad, att), torch.cumsum(pad, dim=1) - 1, None)
+        if query is None:
+            return Context(cache=cache, pad=pad), None
+        cache.crop(pad.shape[1] - 1)
+        return Context(cache=cache, pad=pad[:, :-1]), hidden[:, -1:]
 
-    def _slot_pass(self, context: Context, embed: Tensor, commit: bool) -> Tensor:
-        """One token (B, 1, D) at the next slot, attending to the whole context and itself.
-
-        commit=True keeps its keys/values in the cache (a written thought); commit=False
-        crops them off again (a read by a slot query). Returns the final hidden state (B, 1, D).
-        """
+    def _append(self, context: Context, embeds: Tensor, read_last: bool) -> Tensor:
+        """New tokens (B, m, D) after the context at the next positions, each its own attention
+        block: token j sees the valid context, the new tokens before it and itself. All are
+        committed to the cache, except the last with read_last=True (a slot query, whose keys
+        and values are cropped off again). Returns their final hidden states (B, m, D)."""
+        batch, count = embeds.shape[:2]
         length = context.cache.get_seq_length()
-        valid = torch.ones_like(context.pad[:, :1])
-        mask = torch.cat([context.pad, valid], dim=1)[:, None, :]
-        hidden, _ = self._vlm_pass(embed.to(self.vlm_dtype), mask, context.next_position, context.cache)
-        if commit:
-            context.pad = torch.cat([context.pad, valid], dim=1)
-        else:
-            context.cache.crop(length)
+        new = torch.ones(batch, count, dtype=torch.bool, device=embeds.device)
+        mask = torch.cat([context.pad[:, None, :].expand(-1, count, -1), make_att_2d_masks(new, new.long())], dim=2)
+        positions = context.next_position + torch.arange(count, device=embeds.device)
+        hidden, _ = self._vlm_pass(embeds.to(self.vlm_dtype), mask, positions, context.cache)
+        kept = count - int(read_last)
+        context.cache.crop(length + kept)
+        context.pad = torch.cat([context.pad, new[:, :kept]], dim=1)
         return hidden
 
-    def think(self, context: Context, num_slots: int) -> Thoughts | None:
-        """Sequential thoughts (paper, "Instantiating continuous reasoning as structured thoughts").
+    def think(self, images, img_masks, tokens, masks, num_slots: int) -> tuple[Context, Thoughts | None]:
+        """The prefix and sequential thoughts (paper, "Instantiating continuous reasoning as
+        structured thoughts"), in num_slots + 1 VLM passes over the cache.
 
-        For i = 1..num_slots: tau_i = VLM(query_i | prefix, tau_hat_<i), z_i = q_phi(tau_i),
-        tau_hat_i = p_psi(z_i), then tau_hat_i is committed at slot i. Runs with gradients in
-        training (no teacher forcing). Returns None when no slot is active.
+        For i = 1..N: tau_i = VLM(query_i | prefix, tau_hat_<i), z_i = q_phi(tau_i),
+        tau_hat_i = p_psi(z_i), committed to the cache at slot i, so slot i + 1 attends to
+        slots <= i only. Pass 0 encodes the prefix and reads query 1; pass i commits tau_hat_i
+        and reads query i + 1 with it; the last pass commits tau_hat_N. Runs with gradients in
+        training (no teacher forcing). Thoughts are None when no slot is active.
         """
-        if num_slots == 0:
-            return None
-        batch = context.pad.shape[0]
+        queries = [q.expand(tokens.shape[0], 1, -1) for q in self.thoughts.slot_queries[:num_slots, None]] if num_slots else []
+        context, hidden = self.encode_prefix(images, img_masks, tokens, masks, queries[0] if queries else None)
         taus, codes, tau_hats = [], [], []
         for i in range(num_slots):
-            query = self.thoughts.slot_queries[i].expand(batch, 1, -1)
-            tau = self._slot_pass(context, query, commit=False).float()
+            tau = hidden[:, -1:].float()
             code = self.thoughts.encode(tau)
             tau_hat = self.thoughts.decode(code)
-            self._slot_pass(context, tau_hat, commit=True)
             taus.append(tau), codes.append(code), tau_hats.append(tau_hat)
-        return Thoughts(tau=torch.cat(taus, 1), code=torch.cat(codes, 1), tau_hat=torch.cat(tau_hats, 1))
+            more = i + 1 < num_slots
+            hidden = self._append(context, torch.cat([tau_hat, queries[i + 1]], 1) if more else tau_hat, read_last=more)
+        if not num_slots:
+            return context, None
+        return context, Thoughts(tau=torch.cat(taus, 1), code=torch.cat(codes, 1), tau_hat=torch.cat(tau_hats, 1))
 
     def commit_codes(self, context: Context, codes: Tensor) -> None:
-        """Decode given codes (B, N, d_z) with this model's decoder and commit them in order:
-        how the teacher consumes the student's z (tau_hat^ema = p_psi_bar(z))."""
-        for i in range(codes.shape[1]):
-            self._slot_pass(context, self.thoughts.decode(codes[:, i : i + 1]), commit=True)
+        """Decode given codes (B, N, d_z) with this model's decoder and commit them, block-causal
+        in one pass: how the teacher consumes the student's z (tau_hat^ema = p_psi_bar(z))."""
+        self._append(context, self.thoughts.decode(codes), read_last=False)
 
     def velocity(self, context: Context, x_t: Tensor, time: Tensor) -> Tensor:
         """v(o, x, x_t, t; tau_hat): the action expert over the cached context, (B, H, max_action_dim)."""
@@ -231,8 +243,7 @@ class CRModel(PI05Pytorch):
 
     def forward(self, images, img_masks, tokens, masks, x_t, time, num_slots) -> tuple[Tensor, Thoughts | None]:
         """The student's training pass: prefix, thoughts (with gradients), then v_theta for x_t at t."""
-        context = self.encode_prefix(images, img_masks, tokens, masks)
-        thoughts = self.think(context, num_slots)
+        context, thoughts = self.think(images, img_masks, tokens, masks, num_slots)
         return self.velocity(context, x_t, time), thoughts
 
     @torch.no_grad()
@@ -246,8 +257,7 @@ class CRModel(PI05Pytorch):
         if noise is None:
             shape = (tokens.shape[0], self.config.chunk_size, self.config.max_action_dim)
             noise = self.sample_noise(shape, tokens.device)
-        context = self.encode_prefix(images, img_masks, tokens, masks)
-        thoughts = self.think(context, num_slots)
+        context, thoughts = self.think(images, img_masks, tokens, masks, num_slots)
         actions = euler_integrate(
             lambda x_t, time: self.velocity(context, x_t, time),
             noise,
@@ -395,7 +405,7 @@ class CRPolicy(PI05Policy):
         """L_verify (B,): the teacher acts from the student's codes z (paper, "Reusable reasoning
         through self-verification"); its gradient reaches the student only through z."""
         with torch.no_grad():  # the prefix never attends to thoughts: no path to z there
-            context = self.teacher.encode_prefix(images, img_masks, tokens, masks)
+            context, _ = self.teacher.encode_prefix(images, img_masks, tokens, masks)
         self.teacher.commit_codes(context, codes)
         velocity = self.teacher.velocity(context, x_t, time)
         return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)

@@ -37,8 +37,7 @@ def test_sequential_cached_thoughts_equal_a_cache_free_recomputation():
     policy = make_policy(num_thought_slots=3)
     inputs = model_inputs(policy, tiny_batch(policy.config))
     with torch.no_grad():
-        context = policy.model.encode_prefix(*inputs)
-        thoughts = policy.model.think(context, 3)
+        context, thoughts = policy.model.think(*inputs, 3)
         tau, tau_hat = cache_free_thoughts(policy.model, inputs, 3)
     assert thoughts.tau.shape == (2, 3, 64) and thoughts.code.shape == (2, 3, 128)
     assert torch.allclose(thoughts.tau, tau, atol=1e-5)
@@ -54,8 +53,7 @@ def test_cached_action_expert_equals_joint_attention_over_prefix_thoughts_and_ac
     inputs = model_inputs(policy, tiny_batch(policy.config))
     x_t, time = torch.randn(2, 16, 32), torch.tensor([0.3, 0.9])
     with torch.no_grad():
-        context = model.encode_prefix(*inputs)
-        thoughts = model.think(context, 2)
+        context, thoughts = model.think(*inputs, 2)
         cached = model.velocity(context, x_t, time)
         embs, pad, att = model.embed_prefix(*inputs)
         suffix, suffix_pad, suffix_att, cond = model.embed_suffix(x_t, time)
@@ -94,8 +92,7 @@ def test_thought_causality():
         model.thoughts.decode = perturbed
         try:
             with torch.no_grad():
-                context = model.encode_prefix(*inputs)
-                thoughts = model.think(context, 2)
+                context, thoughts = model.think(*inputs, 2)
                 return thoughts, model.velocity(context, x_t, time)
         finally:
             del model.thoughts.decode
@@ -330,3 +327,18 @@ def test_training_noise_comes_from_the_policys_own_stream():
     again, _ = policy.compute_losses(batch)
     assert all(torch.equal(first[k], again[k]) for k in first)
     assert not torch.equal(policy.rng_state, stream)  # the stream advanced
+
+
+def test_teacher_commits_all_codes_in_one_pass_as_if_one_by_one():
+    policy = make_policy(num_thought_slots=3)
+    model = policy.model
+    inputs = model_inputs(policy, tiny_batch(policy.config))
+    codes, x_t, time = torch.randn(2, 3, 128), torch.randn(2, 16, 32), torch.full((2,), 0.4)
+    with torch.no_grad():
+        together, _ = model.encode_prefix(*inputs)
+        model.commit_codes(together, codes)
+        one_by_one, _ = model.encode_prefix(*inputs)
+        for i in range(3):
+            model.commit_codes(one_by_one, codes[:, i : i + 1])
+        assert torch.equal(together.pad, one_by_one.pad)
+        assert torch.allclose(model.velocity(together, x_t, time), model.velocity(one_by_one, x_t, time), atol=1e-5)
