@@ -197,7 +197,7 @@ class CRModel(PI05Pytorch):
 
     def think(self, images, img_masks, tokens, masks, num_slots: int) -> tuple[Context, Thoughts | None]:
         """The prefix and sequential thoughts (paper, "Instantiating continuous reasoning as
-        structured thoughts"), in num_slots + 1 VLM passes over the cache.
+        structured thoughts"), in num_slots + 1 VLM passes over the cache (+1 with gradients).
 
         For i = 1..N: tau_i = VLM(query_i | prefix, tau_hat_<i), z_i = q_phi(tau_i),
         tau_hat_i = p_psi(z_i), committed to the cache at slot i, so slot i + 1 attends to
@@ -206,7 +206,14 @@ class CRModel(PI05Pytorch):
         training (no teacher forcing). Thoughts are None when no slot is active.
         """
         queries = [q.expand(tokens.shape[0], 1, -1) for q in self.thoughts.slot_queries[:num_slots, None]] if num_slots else []
-        context, hidden = self.encode_prefix(images, img_masks, tokens, masks, queries[0] if queries else None)
+        if queries and torch.is_grad_enabled():
+            # A read riding with the prefix pass would keep the prefix's last-layer activations
+            # for backward (a 1/depth share of its activation memory): with gradients, query 1
+            # reads in a pass of its own (N + 2 passes).
+            context, _ = self.encode_prefix(images, img_masks, tokens, masks)
+            hidden = self._append(context, queries[0], read_last=True)
+        else:
+            context, hidden = self.encode_prefix(images, img_masks, tokens, masks, queries[0] if queries else None)
         taus, codes, tau_hats = [], [], []
         for i in range(num_slots):
             tau = hidden[:, -1:].float()

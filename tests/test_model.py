@@ -33,10 +33,11 @@ def test_tiny_size_is_well_under_five_million_parameters():
     assert sum(p.numel() for p in policy.model.parameters()) < 1_000_000
 
 
-def test_sequential_cached_thoughts_equal_a_cache_free_recomputation():
+@pytest.mark.parametrize("grad", [False, True])  # with gradients, query 1 reads in its own pass
+def test_sequential_cached_thoughts_equal_a_cache_free_recomputation(grad):
     policy = make_policy(num_thought_slots=3)
     inputs = model_inputs(policy, tiny_batch(policy.config))
-    with torch.no_grad():
+    with torch.set_grad_enabled(grad):
         context, thoughts = policy.model.think(*inputs, 3)
         tau, tau_hat = cache_free_thoughts(policy.model, inputs, 3)
     assert thoughts.tau.shape == (2, 3, 64) and thoughts.code.shape == (2, 3, 128)
