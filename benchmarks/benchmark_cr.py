@@ -60,7 +60,10 @@ def cr_config(size: str, cameras: int = 3, horizon: int = 16, slots: int = 2, **
         use_thoughts=slots > 0,
         thought_curriculum_steps=(0, 0),
         input_features={
-            **{f"observation.images.cam{i}": PolicyFeature(FeatureType.VISUAL, (3, pixels, pixels)) for i in range(cameras)},
+            **{
+                f"observation.images.cam{i}": PolicyFeature(FeatureType.VISUAL, (3, pixels, pixels))
+                for i in range(cameras)
+            },
             "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
         },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
@@ -75,10 +78,14 @@ class Pi05Baseline:
     def __init__(self, config: CRConfig):
         self.config = config  # with `parameters`, what PI05Policy._preprocess_images reads
         if config.paligemma_variant == "gemma_2b":
-            pi05 = PI05Config(chunk_size=config.chunk_size, n_action_steps=config.chunk_size, dtype=config.dtype)
+            pi05 = PI05Config(
+                chunk_size=config.chunk_size, n_action_steps=config.chunk_size, dtype=config.dtype
+            )
             self.model = PI05Pytorch(pi05)
         else:
-            self.model = CRModel(CRConfig(**{**vars(config), "use_thoughts": False, "use_chunk_causal_mask": False}))
+            self.model = CRModel(
+                CRConfig(**{**vars(config), "use_thoughts": False, "use_chunk_causal_mask": False})
+            )
         self.model.to(config.device)
         self.optimizer = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=1e-5)
 
@@ -101,7 +108,9 @@ class Pi05Baseline:
 class CRRunner:
     def __init__(self, config: CRConfig):
         self.policy = CRPolicy(config)
-        self.optimizer = torch.optim.AdamW([p for p in self.policy.get_optim_params() if p.requires_grad], lr=1e-5)
+        self.optimizer = torch.optim.AdamW(
+            [p for p in self.policy.get_optim_params() if p.requires_grad], lr=1e-5
+        )
 
     def train_step(self, batch):
         self.policy.train()
@@ -123,7 +132,9 @@ def make_batch(config: CRConfig, batch_size: int) -> dict:
     return batch | {
         "observation.state": torch.rand(batch_size, STATE_DIM, device=device),
         "observation.language.tokens": torch.randint(4, 800, (batch_size, length), device=device),
-        "observation.language.attention_mask": torch.ones(batch_size, length, dtype=torch.bool, device=device),
+        "observation.language.attention_mask": torch.ones(
+            batch_size, length, dtype=torch.bool, device=device
+        ),
         "action": torch.randn(batch_size, config.chunk_size, ACTION_DIM, device=device),
         "action_is_pad": torch.zeros(batch_size, config.chunk_size, dtype=torch.bool, device=device),
     }
@@ -169,7 +180,9 @@ def steps(model: str, runner, config: CRConfig, train_batch: int):
             return images, masks, b["observation.language.tokens"], b["observation.language.attention_mask"]
 
         train_inputs, infer_inputs = to_inputs(train), to_inputs(infer)
-        actions = runner.model.action_in_proj.weight.new_zeros(train_batch, config.chunk_size, config.max_action_dim)
+        actions = runner.model.action_in_proj.weight.new_zeros(
+            train_batch, config.chunk_size, config.max_action_dim
+        )
         actions[..., :ACTION_DIM] = train["action"]
         return (lambda: runner.train_step(train_inputs, actions)), (lambda: runner.infer(infer_inputs))
     return (lambda: runner.train_step(train)), (lambda: runner.infer(infer))
@@ -191,9 +204,14 @@ def measure(configs: dict[str, tuple[str, CRConfig]], args) -> dict[str, dict]:
                 "peak_mib": torch.cuda.max_memory_allocated() / 2**20,
             }
         return rows
-    closures = {name: steps(model, build(model, config), config, train_batch) for name, (model, config) in configs.items()}
+    closures = {
+        name: steps(model, build(model, config), config, train_batch)
+        for name, (model, config) in configs.items()
+    }
     infer = interleaved_medians({n: c[1] for n, c in closures.items()}, args.warmup, args.repeats, device)
-    train = interleaved_medians({n: c[0] for n, c in closures.items()}, args.warmup, args.train_repeats, device)
+    train = interleaved_medians(
+        {n: c[0] for n, c in closures.items()}, args.warmup, args.train_repeats, device
+    )
     return {name: {"infer_s": infer[name], "train_s": train[name]} for name in configs}
 
 
@@ -203,7 +221,9 @@ def cpu_peak_rss(model: str, size: str, args) -> float:
     # glibc then maps large blocks and returns them when freed, so RSS follows live memory
     # (repeatable to 0.1 MiB; with its default arenas the peak varies by +-50 MiB run to run).
     env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_ARENA_MAX": "1"}
-    out = subprocess.run([sys.executable, __file__, "--rss-probe", probe], capture_output=True, text=True, check=True, env=env)
+    out = subprocess.run(
+        [sys.executable, __file__, "--rss-probe", probe], capture_output=True, text=True, check=True, env=env
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])["peak_mib"]
 
 
@@ -235,7 +255,8 @@ def main_table(size: str, args) -> dict:
     allowance = weights_mib(config)
     base = rows["pi05"]
     ratios = {
-        f"{model}/pi05": {k: rows[model][k] / base[k] for k in ("infer_s", "train_s", "peak_mib")} for model in MODELS[1:]
+        f"{model}/pi05": {k: rows[model][k] / base[k] for k in ("infer_s", "train_s", "peak_mib")}
+        for model in MODELS[1:]
     }
     return {"rows": rows, "ratios": ratios, "teacher_weights_mib": allowance,
             "memory_goal_met": rows["cr"]["peak_mib"] <= base["peak_mib"] + allowance}  # fmt: skip
@@ -249,25 +270,36 @@ def scaling(size: str, args) -> list[dict]:
     out = []
     for point in grid:
         baseline = {k: v for k, v in point.items() if k != "slots"}
-        rows = measure({"cr": ("cr", cr_config(size, **point)), "pi05": ("pi05", cr_config(size, **baseline))}, quick)
+        rows = measure(
+            {"cr": ("cr", cr_config(size, **point)), "pi05": ("pi05", cr_config(size, **baseline))}, quick
+        )
         ratios = {f"{k}_ratio": rows["cr"][k] / rows["pi05"][k] for k in ("infer_s", "train_s")}
         out.append({"point": point, **rows, **ratios})
-        print(f"  {point}: infer {ratios['infer_s_ratio']:.3f}x  train {ratios['train_s_ratio']:.3f}x", flush=True)
+        print(
+            f"  {point}: infer {ratios['infer_s_ratio']:.3f}x  train {ratios['train_s_ratio']:.3f}x",
+            flush=True,
+        )
     return out
 
 
 def print_table(size: str, table: dict) -> None:
     print(f"\n{size}: {'model':<14}{'infer_s':>10}{'train_s':>10}{'peak_mib':>10}")
     for model, row in table["rows"].items():
-        print(f"{'':<{len(size) + 2}}{model:<14}{row['infer_s']:>10.4f}{row['train_s']:>10.4f}{row['peak_mib']:>10.0f}")
+        print(
+            f"{'':<{len(size) + 2}}{model:<14}{row['infer_s']:>10.4f}{row['train_s']:>10.4f}{row['peak_mib']:>10.0f}"
+        )
     for name, ratio in table["ratios"].items():
-        print(f"{'':<{len(size) + 2}}{name:<14}{ratio['infer_s']:>10.3f}{ratio['train_s']:>10.3f}{ratio['peak_mib']:>10.3f}")
+        print(
+            f"{'':<{len(size) + 2}}{name:<14}{ratio['infer_s']:>10.3f}{ratio['train_s']:>10.3f}{ratio['peak_mib']:>10.3f}"
+        )
     print(f"{'':<{len(size) + 2}}memory goal (cr <= pi05 + {table['teacher_weights_mib']:.0f} MiB of teacher weights): "
           f"{'met' if table['memory_goal_met'] else 'NOT met'}")  # fmt: skip
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--sizes", nargs="+", default=["tiny", "bench"], choices=sorted(SIZES))
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=5)

@@ -21,7 +21,9 @@ from lerobot.envs.utils import preprocess_observation
 TASKS = {"pusht": "push the T-shaped block onto the target", "aloha": "insertion"}
 
 
-def make_dataset(env_type: str, root: str | Path, episodes: int = 2, steps: int = 10, image_size: int = 96, seed: int = 0):
+def make_dataset(
+    env_type: str, root: str | Path, episodes: int = 2, steps: int = 10, image_size: int = 96, seed: int = 0
+):
     root = Path(root)
     if root.exists():
         shutil.rmtree(root)
@@ -32,21 +34,39 @@ def make_dataset(env_type: str, root: str | Path, episodes: int = 2, steps: int 
     first = preprocess_observation(observation)
     features = {
         key: (
-            {"dtype": "image", "shape": tuple(value.shape[2:]) + (3,), "names": ["height", "width", "channel"]}
+            {
+                "dtype": "image",
+                "shape": tuple(value.shape[2:]) + (3,),
+                "names": ["height", "width", "channel"],
+            }
             if value.ndim == 4
-            else {"dtype": "float32", "shape": (value.shape[1],), "names": [f"state_{i}" for i in range(value.shape[1])]}
+            else {
+                "dtype": "float32",
+                "shape": (value.shape[1],),
+                "names": [f"state_{i}" for i in range(value.shape[1])],
+            }
         )
         for key, value in first.items()
     }
     action_dim = env.action_space.shape[-1]
-    features["action"] = {"dtype": "float32", "shape": (action_dim,), "names": [f"action_{i}" for i in range(action_dim)]}
-    dataset = LeRobotDataset.create(f"local/{env_type}_random", fps=env_config.fps, features=features, root=root, use_videos=False)
+    features["action"] = {
+        "dtype": "float32",
+        "shape": (action_dim,),
+        "names": [f"action_{i}" for i in range(action_dim)],
+    }
+    dataset = LeRobotDataset.create(
+        f"local/{env_type}_random", fps=env_config.fps, features=features, root=root, use_videos=False
+    )
     for episode in range(episodes):
         observation, _ = env.reset(seed=seed + episode)
         for _ in range(steps):
             action = env.action_space.sample()
             frame = {
-                key: (value[0].permute(1, 2, 0).mul(255).round().byte().numpy() if value.ndim == 4 else value[0].numpy())
+                key: (
+                    value[0].permute(1, 2, 0).mul(255).round().byte().numpy()
+                    if value.ndim == 4
+                    else value[0].numpy()
+                )
                 for key, value in preprocess_observation(observation).items()
             }
             dataset.add_frame({**frame, "action": action[0].astype(np.float32), "task": TASKS[env_type]})
@@ -58,7 +78,9 @@ def make_dataset(env_type: str, root: str | Path, episodes: int = 2, steps: int 
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--env", choices=sorted(TASKS), default="pusht")
     parser.add_argument("--root", required=True)
     parser.add_argument("--episodes", type=int, default=2)

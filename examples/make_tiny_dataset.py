@@ -27,12 +27,18 @@ def render(position: np.ndarray, size: int) -> np.ndarray:
     return image
 
 
-def make_dataset(root: str | Path, episodes: int = 6, steps: int = 40, image_size: int = 32, seed: int = 0) -> LeRobotDataset:
+def make_dataset(
+    root: str | Path, episodes: int = 6, steps: int = 40, image_size: int = 32, seed: int = 0
+) -> LeRobotDataset:
     root = Path(root)
     if root.exists():
         shutil.rmtree(root)
     features = {
-        "observation.images.top": {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channel"]},
+        "observation.images.top": {
+            "dtype": "image",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channel"],
+        },
         "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
         "action": {"dtype": "float32", "shape": (2,), "names": ["dx", "dy"]},
     }
@@ -58,7 +64,9 @@ def make_dataset(root: str | Path, episodes: int = 6, steps: int = 40, image_siz
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--root", default="outputs/cr_tiny_dataset")
     parser.add_argument("--episodes", type=int, default=6)
     parser.add_argument("--steps", type=int, default=40)

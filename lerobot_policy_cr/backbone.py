@@ -15,7 +15,9 @@ from transformers.models.auto import CONFIG_MAPPING
 TINY_VOCAB_SIZE = 1024  # the small sizes use the packaged tokenizer's vocabulary
 
 # SigLIP-So400m/14 as π0.5 configures it for the π0.5 sizes.
-_SO400M = dict(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27, num_attention_heads=16, patch_size=14)
+_SO400M = dict(
+    hidden_size=1152, intermediate_size=4304, num_hidden_layers=27, num_attention_heads=16, patch_size=14
+)
 # π0.5's layer code reshapes attention with 8 heads and needs equal depth, head_dim and kv
 # heads in the VLM and the expert, so the small sizes only shrink widths and depth (one
 # variant name serves both). gemma_tiny is the test size; gemma_bench keeps π0.5's token
@@ -27,7 +29,9 @@ SMALL_VARIANTS = {
     ),
     "gemma_bench": (
         GemmaConfig(width=128, depth=4, mlp_dim=256, num_heads=8, num_kv_heads=1, head_dim=16),
-        dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4, patch_size=14),
+        dict(
+            hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4, patch_size=14
+        ),
     ),
 }
 GEMMA_VARIANTS = ("gemma_2b", "gemma_300m", *SMALL_VARIANTS)

@@ -140,7 +140,10 @@ class CRConfig(PI05Config):
 
     def validate_features(self) -> None:
         super().validate_features()
-        for key, limit, name in ((ACTION, self.max_action_dim, "max_action_dim"), (OBS_STATE, self.max_state_dim, "max_state_dim")):
+        for key, limit, name in (
+            (ACTION, self.max_action_dim, "max_action_dim"),
+            (OBS_STATE, self.max_state_dim, "max_state_dim"),
+        ):
             features = self.output_features if key == ACTION else self.input_features
             dim = features[key].shape[0]
             if dim > limit:

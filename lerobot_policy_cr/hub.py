@@ -99,7 +99,9 @@ def write_hub_folder(policy, folder: Path, train_config=None, state_dict=None, d
     """Stage the upload in `folder`: config.json, model.safetensors (student), train_config.json, README.md."""
     folder.mkdir(parents=True, exist_ok=True)
     state_dict = state_dict if state_dict is not None else policy.state_dict()
-    policy.save_pretrained(folder, state_dict={k: v for k, v in state_dict.items() if not k.startswith("teacher.")})
+    policy.save_pretrained(
+        folder, state_dict={k: v for k, v in state_dict.items() if not k.startswith("teacher.")}
+    )
     model_card(policy.config, train_config, dataset_meta).save(folder / "README.md")
     if train_config is not None:
         train_config.save_pretrained(folder)
@@ -112,7 +114,10 @@ def push_folder(folder: Path, repo_id: str, private: bool | None, local_checkpoi
         api = HfApi()
         repo_id = api.create_repo(repo_id=repo_id, private=private, exist_ok=True).repo_id
         api.upload_folder(
-            repo_id=repo_id, repo_type="model", folder_path=folder, commit_message="Upload CR policy and model card"
+            repo_id=repo_id,
+            repo_type="model",
+            folder_path=folder,
+            commit_message="Upload CR policy and model card",
         )
     except Exception as error:
         raise ConnectionError(

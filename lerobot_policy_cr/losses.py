@@ -53,7 +53,9 @@ def imq_mmd(z: Tensor, prior: Tensor, scales: tuple[float, ...]) -> Tensor:
     """
     n = z.shape[0]
     if n < 2 or prior.shape[0] != n:
-        raise ValueError(f"imq_mmd needs n >= 2 codes and as many prior samples, got {n} and {prior.shape[0]}")
+        raise ValueError(
+            f"imq_mmd needs n >= 2 codes and as many prior samples, got {n} and {prior.shape[0]}"
+        )
     off_diagonal = ~torch.eye(n, dtype=torch.bool, device=z.device)
     k_zz = imq_kernel(z, z, scales)[off_diagonal].sum() / (n * (n - 1))
     k_pp = imq_kernel(prior, prior, scales)[off_diagonal].sum() / (n * (n - 1))

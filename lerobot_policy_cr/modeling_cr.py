@@ -106,7 +106,9 @@ class CRModel(PI05Pytorch):
         self.config = config
         self.rtc_processor = rtc_processor
         if config.image_resolution[0] != config.image_resolution[1]:
-            raise ValueError(f"policy.image_resolution={config.image_resolution} must be square for PaliGemma")
+            raise ValueError(
+                f"policy.image_resolution={config.image_resolution} must be square for PaliGemma"
+            )
         self.paligemma_with_expert = CRPaliGemmaWithExpert(
             config.paligemma_variant,
             config.action_expert_variant,
@@ -147,7 +149,9 @@ class CRModel(PI05Pytorch):
 
     @property
     def vlm_dtype(self) -> torch.dtype:
-        return self.paligemma_with_expert.paligemma.model.language_model.layers[0].self_attn.q_proj.weight.dtype
+        return self.paligemma_with_expert.paligemma.model.language_model.layers[
+            0
+        ].self_attn.q_proj.weight.dtype
 
     def embed_suffix(self, noisy_actions, timestep):
         """π0.5's suffix embedding with the chunk-causal block structure."""
@@ -155,7 +159,9 @@ class CRModel(PI05Pytorch):
         att_masks = self._suffix_block_starts[None, :].expand(embs.shape[0], -1)
         return embs, pad_masks, att_masks, adarms_cond
 
-    def _vlm_pass(self, embeds: Tensor, mask_2d: Tensor, position_ids: Tensor, cache) -> tuple[Tensor, object]:
+    def _vlm_pass(
+        self, embeds: Tensor, mask_2d: Tensor, position_ids: Tensor, cache
+    ) -> tuple[Tensor, object]:
         (hidden, _), cache = self.paligemma_with_expert.forward(
             attention_mask=prepare_attention_masks_4d(mask_2d),
             position_ids=position_ids,
@@ -165,14 +171,20 @@ class CRModel(PI05Pytorch):
         )
         return hidden, cache
 
-    def encode_prefix(self, images, img_masks, tokens, masks, query: Tensor | None = None) -> tuple[Context, Tensor | None]:
+    def encode_prefix(
+        self, images, img_masks, tokens, masks, query: Tensor | None = None
+    ) -> tuple[Context, Tensor | None]:
         """Images and language through the VLM once; the prefix is bidirectional and never sees
         thoughts. A slot query (B, 1, D) may ride along as a read: it sees the whole prefix, is
         left out of the cache, and its final hidden state (B, 1, D) is returned."""
         embs, pad, att = self.embed_prefix(images, img_masks, tokens, masks)
         if query is not None:
             ones = torch.ones_like(pad[:, :1])
-            embs, pad, att = torch.cat([embs, query.to(embs.dtype)], 1), torch.cat([pad, ones], 1), torch.cat([att, ones], 1)
+            embs, pad, att = (
+                torch.cat([embs, query.to(embs.dtype)], 1),
+                torch.cat([pad, ones], 1),
+                torch.cat([att, ones], 1),
+            )
         hidden, cache = self._vlm_pass(embs, make_att_2d_masks(pad, att), torch.cumsum(pad, dim=1) - 1, None)
         if query is None:
             return Context(cache=cache, pad=pad), None
@@ -187,7 +199,9 @@ class CRModel(PI05Pytorch):
         batch, count = embeds.shape[:2]
         length = context.cache.get_seq_length()
         new = torch.ones(batch, count, dtype=torch.bool, device=embeds.device)
-        mask = torch.cat([context.pad[:, None, :].expand(-1, count, -1), make_att_2d_masks(new, new.long())], dim=2)
+        mask = torch.cat(
+            [context.pad[:, None, :].expand(-1, count, -1), make_att_2d_masks(new, new.long())], dim=2
+        )
         positions = context.next_position + torch.arange(count, device=embeds.device)
         hidden, _ = self._vlm_pass(embeds.to(self.vlm_dtype), mask, positions, context.cache)
         kept = count - int(read_last)
@@ -205,7 +219,11 @@ class CRModel(PI05Pytorch):
         and reads query i + 1 with it; the last pass commits tau_hat_N. Runs with gradients in
         training (no teacher forcing). Thoughts are None when no slot is active.
         """
-        queries = [q.expand(tokens.shape[0], 1, -1) for q in self.thoughts.slot_queries[:num_slots, None]] if num_slots else []
+        queries = (
+            [q.expand(tokens.shape[0], 1, -1) for q in self.thoughts.slot_queries[:num_slots, None]]
+            if num_slots
+            else []
+        )
         if queries and torch.is_grad_enabled():
             # A read riding with the prefix pass would keep the prefix's last-layer activations
             # for backward (a 1/depth share of its activation memory): with gradients, query 1
@@ -213,7 +231,9 @@ class CRModel(PI05Pytorch):
             context, _ = self.encode_prefix(images, img_masks, tokens, masks)
             hidden = self._append(context, queries[0], read_last=True)
         else:
-            context, hidden = self.encode_prefix(images, img_masks, tokens, masks, queries[0] if queries else None)
+            context, hidden = self.encode_prefix(
+                images, img_masks, tokens, masks, queries[0] if queries else None
+            )
         taus, codes, tau_hats = [], [], []
         for i in range(num_slots):
             tau = hidden[:, -1:].float()
@@ -221,10 +241,14 @@ class CRModel(PI05Pytorch):
             tau_hat = self.thoughts.decode(code)
             taus.append(tau), codes.append(code), tau_hats.append(tau_hat)
             more = i + 1 < num_slots
-            hidden = self._append(context, torch.cat([tau_hat, queries[i + 1]], 1) if more else tau_hat, read_last=more)
+            hidden = self._append(
+                context, torch.cat([tau_hat, queries[i + 1]], 1) if more else tau_hat, read_last=more
+            )
         if not num_slots:
             return context, None
-        return context, Thoughts(tau=torch.cat(taus, 1), code=torch.cat(codes, 1), tau_hat=torch.cat(tau_hats, 1))
+        return context, Thoughts(
+            tau=torch.cat(taus, 1), code=torch.cat(codes, 1), tau_hat=torch.cat(tau_hats, 1)
+        )
 
     def commit_codes(self, context: Context, codes: Tensor) -> None:
         """Decode given codes (B, N, d_z) with this model's decoder and commit them, block-causal
@@ -248,7 +272,9 @@ class CRModel(PI05Pytorch):
         context.cache.crop(length)  # the expert appends its tokens to the cache it reads
         return self.action_out_proj(suffix_out[:, -self.config.chunk_size :].float())
 
-    def forward(self, images, img_masks, tokens, masks, x_t, time, num_slots) -> tuple[Tensor, Thoughts | None]:
+    def forward(
+        self, images, img_masks, tokens, masks, x_t, time, num_slots
+    ) -> tuple[Tensor, Thoughts | None]:
         """The student's training pass: prefix, thoughts (with gradients), then v_theta for x_t at t."""
         context, thoughts = self.think(images, img_masks, tokens, masks, num_slots)
         return self.velocity(context, x_t, time), thoughts
@@ -393,19 +419,33 @@ class CRPolicy(PI05Policy):
         t = time[:, None, None]
         x_t = t * noise + (1 - t) * actions  # x_t = (1 - t) a + t eps
         u_t = (noise - actions)[..., : self.config.output_features[ACTION].shape[0]]  # u_t = eps - a
-        valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(u_t[..., 0], dtype=torch.bool)
+        valid = (
+            ~batch["action_is_pad"]
+            if "action_is_pad" in batch
+            else torch.ones_like(u_t[..., 0], dtype=torch.bool)
+        )
 
         velocity, thoughts = self.model(images, img_masks, tokens, masks, x_t, time, num_slots)
         losses = {"fm": masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)}
         zero = torch.zeros_like(losses["fm"])
         if self.config.wae_enabled:
-            losses["wae_rec"] = zero if thoughts is None else reconstruction_loss(thoughts.tau, thoughts.tau_hat)
+            losses["wae_rec"] = (
+                zero if thoughts is None else reconstruction_loss(thoughts.tau, thoughts.tau_hat)
+            )
             losses["mmd"] = (
-                zero if thoughts is None else global_imq_mmd(thoughts.code.flatten(0, 1), prior, self.config.imq_scales).expand_as(zero)
+                zero
+                if thoughts is None
+                else global_imq_mmd(thoughts.code.flatten(0, 1), prior, self.config.imq_scales).expand_as(
+                    zero
+                )
             )
         if self.config.verification_enabled:
             self._ensure_teacher()
-            losses["verify"] = zero if thoughts is None else self._verify_loss(images, img_masks, tokens, masks, thoughts.code, x_t, time, u_t, valid)
+            losses["verify"] = (
+                zero
+                if thoughts is None
+                else self._verify_loss(images, img_masks, tokens, masks, thoughts.code, x_t, time, u_t, valid)
+            )
         return losses, thoughts
 
     def _verify_loss(self, images, img_masks, tokens, masks, codes, x_t, time, u_t, valid) -> Tensor:
@@ -455,7 +495,11 @@ class CRPolicy(PI05Policy):
 
     def _append_latent_codes(self) -> None:
         """One JSON line per horizon: {"episode", "call", "codes": (B, N, d_z) nested lists}."""
-        record = {"episode": self._episode, "call": self._call_in_episode, "codes": self.latest_latent_codes.cpu().tolist()}
+        record = {
+            "episode": self._episode,
+            "call": self._call_in_episode,
+            "codes": self.latest_latent_codes.cpu().tolist(),
+        }
         path = Path(self.config.latent_codes_file)
         path.parent.mkdir(parents=True, exist_ok=True)
         with path.open("a") as file:
@@ -468,16 +512,25 @@ class CRPolicy(PI05Policy):
         state_dict = state_dict if state_dict is not None else self.state_dict()
         student = {k: v for k, v in state_dict.items() if not k.startswith("teacher.")}
         teacher = {k[len("teacher.") :]: v for k, v in state_dict.items() if k.startswith("teacher.")}
-        save_torch_state_dict(student, save_directory, filename_pattern="model{suffix}.safetensors", max_shard_size="1000GB")
+        save_torch_state_dict(
+            student, save_directory, filename_pattern="model{suffix}.safetensors", max_shard_size="1000GB"
+        )
         if teacher:
-            save_torch_state_dict(teacher, save_directory, filename_pattern="teacher{suffix}.safetensors", max_shard_size="1000GB")
+            save_torch_state_dict(
+                teacher,
+                save_directory,
+                filename_pattern="teacher{suffix}.safetensors",
+                max_shard_size="1000GB",
+            )
 
     def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):
         """Upload the inference artefact (no teacher) with a CR model card (`hub.py`)."""
         if peft_model is not None:
             raise NotImplementedError("CR does not support PEFT adapters yet: train without --peft")
         with TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
-            folder = write_hub_folder(self, Path(tmp) / "upload", cfg, state_dict=state_dict, dataset_meta=dataset_meta)
+            folder = write_hub_folder(
+                self, Path(tmp) / "upload", cfg, state_dict=state_dict, dataset_meta=dataset_meta
+            )
             local = f"{cfg.output_dir}/checkpoints/last" if cfg is not None else "the output directory"
             push_folder(folder, self.config.repo_id, self.config.private, local)
 
@@ -485,7 +538,9 @@ class CRPolicy(PI05Policy):
         return model_card(self.config, cfg, dataset_meta)
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, *, config: CRConfig | None = None, **kwargs) -> "CRPolicy":
+    def from_pretrained(
+        cls, pretrained_name_or_path, *, config: CRConfig | None = None, **kwargs
+    ) -> "CRPolicy":
         """Load a CR checkpoint, or warm-start from a π0.5 checkpoint (`lerobot/pi05_base` or a dir).
 
         Strict: from a CR checkpoint nothing may be missing; from π0.5 only the CR-only modules
@@ -493,7 +548,11 @@ class CRPolicy(PI05Policy):
         teacher is read from teacher.safetensors when the policy trains (resume), else it
         starts as the loaded student.
         """
-        hub_kwargs = {k: kwargs.pop(k) for k in ("revision", "cache_dir", "token", "force_download", "local_files_only") if k in kwargs}
+        hub_kwargs = {
+            k: kwargs.pop(k)
+            for k in ("revision", "cache_dir", "token", "force_download", "local_files_only")
+            if k in kwargs
+        }
         for unused in ("strict", "proxies", "resume_download"):
             kwargs.pop(unused, None)
         if config is None:
@@ -502,13 +561,21 @@ class CRPolicy(PI05Policy):
         student_file = _checkpoint_file(pretrained_name_or_path, STUDENT_FILE, hub_kwargs, required=True)
         state = load_file(student_file)
         state = policy._fix_pytorch_state_dict_keys(state, config)  # π0.5's key fixes
-        state = {k if k.startswith(("model.", *POLICY_BUFFERS)) else f"model.{k}": v for k, v in state.items()}
+        state = {
+            k if k.startswith(("model.", *POLICY_BUFFERS)) else f"model.{k}": v for k, v in state.items()
+        }
         from_pi05 = not any(k.startswith(CR_ONLY_KEYS) for k in state)
-        missing = load_state_dict_strictly(policy, state, allowed_missing=CR_ONLY_KEYS if from_pi05 else (), exclude=("teacher.",))
+        missing = load_state_dict_strictly(
+            policy, state, allowed_missing=CR_ONLY_KEYS if from_pi05 else (), exclude=("teacher.",)
+        )
         if missing:
-            logging.info("Warm start from π0.5 %s: new CR modules %s", pretrained_name_or_path, sorted(missing))
+            logging.info(
+                "Warm start from π0.5 %s: new CR modules %s", pretrained_name_or_path, sorted(missing)
+            )
         if config.verification_enabled:  # loaded only if the policy trains (`_ensure_teacher`)
-            policy._teacher_file = _checkpoint_file(pretrained_name_or_path, TEACHER_FILE, hub_kwargs, required=False)
+            policy._teacher_file = _checkpoint_file(
+                pretrained_name_or_path, TEACHER_FILE, hub_kwargs, required=False
+            )
         policy.to(config.device)
         policy.eval()
         return policy
@@ -526,7 +593,9 @@ def _checkpoint_file(name_or_path, filename: str, hub_kwargs: dict, required: bo
     try:
         return hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs)
     except Exception as error:
-        repo_lacks_file = isinstance(error, EntryNotFoundError) and not isinstance(error, LocalEntryNotFoundError)
+        repo_lacks_file = isinstance(error, EntryNotFoundError) and not isinstance(
+            error, LocalEntryNotFoundError
+        )
         if not required:
             return None
         if repo_lacks_file:
@@ -539,7 +608,10 @@ def _checkpoint_file(name_or_path, filename: str, hub_kwargs: dict, required: bo
 
 
 def load_state_dict_strictly(
-    module: nn.Module, state: dict[str, Tensor], allowed_missing: tuple[str, ...] = (), exclude: tuple[str, ...] = ()
+    module: nn.Module,
+    state: dict[str, Tensor],
+    allowed_missing: tuple[str, ...] = (),
+    exclude: tuple[str, ...] = (),
 ) -> list[str]:
     """`load_state_dict` that fails on any unexpected key and on missing keys outside
     `allowed_missing` (prefixes). Keys under `exclude` are not expected; a key whose tensor is
@@ -548,7 +620,9 @@ def load_state_dict_strictly(
     expected = {k: v for k, v in module.state_dict(keep_vars=True).items() if not k.startswith(exclude)}
     unexpected = sorted(set(state) - set(expected))
     if unexpected:
-        raise KeyError(f"Unexpected keys in the checkpoint (architecture or config mismatch): {unexpected[:20]}")
+        raise KeyError(
+            f"Unexpected keys in the checkpoint (architecture or config mismatch): {unexpected[:20]}"
+        )
     loaded_tensors = {id(expected[k]) for k in state}
     missing = sorted(k for k in expected if k not in state and id(expected[k]) not in loaded_tensors)
     not_allowed = [k for k in missing if not k.startswith(allowed_missing)]

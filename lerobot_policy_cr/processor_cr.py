@@ -60,8 +60,13 @@ class CRPrepareStateTokenizerProcessorStep(Pi05PrepareStateTokenizerProcessorSte
         tasks = complementary.get(self.task_key)
         if self.default_task and isinstance(tasks, (list, tuple)):
             tasks = [task if isinstance(task, str) and task.strip() else self.default_task for task in tasks]
-            transition = {**transition, TransitionKey.COMPLEMENTARY_DATA: {**complementary, self.task_key: tasks}}
-        if tasks is None or (not isinstance(tasks, str) and any(not isinstance(t, str) or not t.strip() for t in tasks)):
+            transition = {
+                **transition,
+                TransitionKey.COMPLEMENTARY_DATA: {**complementary, self.task_key: tasks},
+            }
+        if tasks is None or (
+            not isinstance(tasks, str) and any(not isinstance(t, str) or not t.strip() for t in tasks)
+        ):
             raise ValueError(
                 f"CR needs a task string per sample under '{self.task_key}' (the language instruction); "
                 f"got {tasks!r}. Pass task=... to the robot/env, set the dataset's tasks, or, for envs "
@@ -70,7 +75,11 @@ class CRPrepareStateTokenizerProcessorStep(Pi05PrepareStateTokenizerProcessorSte
         return super().__call__(transition)
 
     def get_config(self) -> dict[str, Any]:
-        return {"max_state_dim": self.max_state_dim, "task_key": self.task_key, "default_task": self.default_task}
+        return {
+            "max_state_dim": self.max_state_dim,
+            "task_key": self.task_key,
+            "default_task": self.default_task,
+        }
 
 
 def make_cr_pre_post_processors(
@@ -91,7 +100,9 @@ def make_cr_pre_post_processors(
         steps.add_batch_dim,
         relative_step,
         steps.normalize,  # before the prompt: the state is discretised from [-1, 1]
-        CRPrepareStateTokenizerProcessorStep(max_state_dim=config.max_state_dim, default_task=config.default_task),
+        CRPrepareStateTokenizerProcessorStep(
+            max_state_dim=config.max_state_dim, default_task=config.default_task
+        ),
         CRTokenizerProcessorStep(
             tokenizer_name=config.tokenizer_name,
             max_length=config.tokenizer_max_length,

@@ -34,7 +34,9 @@ def test_save_load_gives_identical_actions_teacher_and_step(tmp_path):
     assert torch.equal(loaded.rng_state, policy.rng_state)
     batch = tiny_batch(policy.config)
     noise = torch.randn(2, 16, 32)
-    assert torch.equal(policy.predict_action_chunk(batch, noise=noise), loaded.predict_action_chunk(batch, noise=noise))
+    assert torch.equal(
+        policy.predict_action_chunk(batch, noise=noise), loaded.predict_action_chunk(batch, noise=noise)
+    )
     assert loaded.teacher is None  # read from teacher.safetensors once it trains
     loaded(batch)
     for a, b in zip(policy.teacher.state_dict().values(), loaded.teacher.state_dict().values(), strict=True):
@@ -53,7 +55,11 @@ def test_inference_artefact_without_teacher_loads_and_teacher_starts_as_student(
 
 def pi05_format_checkpoint(directory, policy):
     """What a π0.5 checkpoint holds: the backbone and projections under `model.`, nothing of CR."""
-    state = {k: v for k, v in policy.state_dict().items() if k.startswith("model.") and not k.startswith("model.thoughts.")}
+    state = {
+        k: v
+        for k, v in policy.state_dict().items()
+        if k.startswith("model.") and not k.startswith("model.thoughts.")
+    }
     save_torch_state_dict(state, directory)
     return state
 
@@ -93,7 +99,11 @@ def test_corrupted_checkpoint_key_lists_fail(tmp_path, corruption):
 
 def test_cr_checkpoint_missing_a_cr_key_fails(tmp_path):
     source = trained_policy(steps=0)
-    state = {k: v for k, v in source.state_dict().items() if not k.startswith(("teacher.", "model.thoughts.encoder."))}
+    state = {
+        k: v
+        for k, v in source.state_dict().items()
+        if not k.startswith(("teacher.", "model.thoughts.encoder."))
+    }
     save_torch_state_dict(state, tmp_path)
     with pytest.raises(KeyError, match="thoughts.encoder"):
         CRPolicy.from_pretrained(tmp_path, config=source.config)
@@ -125,4 +135,6 @@ def test_saved_config_round_trips_with_portable_names(tmp_path):
     policy.save_pretrained(tmp_path)
     saved = json.loads((tmp_path / "config.json").read_text())
     assert saved["type"] == "cr" and saved["tokenizer_name"] == "lerobot_policy_cr:tiny_tokenizer"
-    assert CRConfig.from_pretrained(tmp_path).thought_curriculum_steps == policy.config.thought_curriculum_steps
+    assert (
+        CRConfig.from_pretrained(tmp_path).thought_curriculum_steps == policy.config.thought_curriculum_steps
+    )

@@ -10,12 +10,23 @@ def test_paper_defaults_and_pi05_sizes():
     config = CRConfig()
     assert (config.chunk_size, config.action_chunk_len, config.num_action_chunks) == (16, 4, 4)
     assert (config.num_thought_slots, config.latent_dim) == (2, 128)
-    assert (config.verify_weight, config.ema_decay, tuple(config.thought_curriculum_steps)) == (0.1, 0.994, (0, 2000))
+    assert (config.verify_weight, config.ema_decay, tuple(config.thought_curriculum_steps)) == (
+        0.1,
+        0.994,
+        (0, 2000),
+    )
     assert (config.paligemma_variant, config.action_expert_variant) == ("gemma_2b", "gemma_300m")
     assert (config.tokenizer_name, config.vocab_size) == (PALIGEMMA_TOKENIZER, PALIGEMMA_VOCAB_SIZE)
     assert config.normalization_mapping["STATE"].value == "QUANTILES"
     assert config.normalization_mapping["ACTION"].value == "QUANTILES"
-    assert all([config.use_gaussian_latent, config.use_chunk_causal_mask, config.use_thoughts, config.use_self_verification])
+    assert all(
+        [
+            config.use_gaussian_latent,
+            config.use_chunk_causal_mask,
+            config.use_thoughts,
+            config.use_self_verification,
+        ]
+    )
 
 
 def test_tiny_size_defaults_to_packaged_tokenizer():
@@ -59,6 +70,15 @@ def test_curriculum_schedule():
     config = tiny_config(thought_curriculum_steps=(0, 2000), num_thought_slots=2)
     assert [config.active_thought_slots(s) for s in (0, 999, 1000, 1999, 2000, 10**6)] == [1, 1, 2, 2, 2, 2]
     config = tiny_config(thought_curriculum_steps=(100, 400), num_thought_slots=3)
-    assert [config.active_thought_slots(s) for s in (0, 99, 100, 199, 200, 300, 399, 400)] == [0, 0, 1, 1, 2, 3, 3, 3]
+    assert [config.active_thought_slots(s) for s in (0, 99, 100, 199, 200, 300, 399, 400)] == [
+        0,
+        0,
+        1,
+        1,
+        2,
+        3,
+        3,
+        3,
+    ]
     assert tiny_config(thought_curriculum_steps=(0, 0)).active_thought_slots(0) == 2
     assert tiny_config(use_thoughts=False).active_thought_slots(10**6) == 0

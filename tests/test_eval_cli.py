@@ -24,7 +24,12 @@ def test_lerobot_eval_runs_a_cr_checkpoint(env, env_flags, dataset_args, extra_t
     from make_env_dataset import make_dataset
 
     dataset = make_dataset(env, tmp_path / "dataset", **dataset_args)
-    run_cli("lerobot-train", *tiny_train_flags(dataset.repo_id, dataset.root, tmp_path / "train", steps=2), *extra_train, cwd=tmp_path)
+    run_cli(
+        "lerobot-train",
+        *tiny_train_flags(dataset.repo_id, dataset.root, tmp_path / "train", steps=2),
+        *extra_train,
+        cwd=tmp_path,
+    )
     checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
     codes = tmp_path / "eval" / "latent_codes.jsonl"
     run_cli(
@@ -46,4 +51,8 @@ def test_lerobot_eval_runs_a_cr_checkpoint(env, env_flags, dataset_args, extra_t
     if env == "pusht":  # 20 steps served 8 at a time: thoughts once per horizon
         assert [r["call"] for r in records] == [0, 1, 2]
     # (B, active slots, d_z): after 2 of the curriculum's (0, 2000) steps one slot is active
-    assert len(records[0]["codes"]) == 1 and len(records[0]["codes"][0]) == 1 and len(records[0]["codes"][0][0]) == 128
+    assert (
+        len(records[0]["codes"]) == 1
+        and len(records[0]["codes"][0]) == 1
+        and len(records[0]["codes"][0][0]) == 128
+    )

@@ -25,7 +25,12 @@ def train_config(tmp_path, policy):
 def test_upload_folder_is_the_inference_artefact_with_a_cr_card(tmp_path):
     policy = CRPolicy(tiny_config(repo_id="me/cr-tiny"))
     folder = write_hub_folder(policy, tmp_path / "upload", train_config(tmp_path, policy))
-    assert sorted(p.name for p in folder.iterdir()) == ["README.md", "config.json", "model.safetensors", "train_config.json"]
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "README.md",
+        "config.json",
+        "model.safetensors",
+        "train_config.json",
+    ]
     weights = load_file(folder / "model.safetensors")
     assert not any(k.startswith("teacher.") for k in weights) and "training_step" in weights
     assert json.loads((folder / "train_config.json").read_text())["policy"]["type"] == "cr"

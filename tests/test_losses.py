@@ -1,11 +1,15 @@
-import os
-
 import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from lerobot_policy_cr.losses import global_imq_mmd, imq_kernel, imq_mmd, masked_velocity_loss, reconstruction_loss
+from lerobot_policy_cr.losses import (
+    global_imq_mmd,
+    imq_kernel,
+    imq_mmd,
+    masked_velocity_loss,
+    reconstruction_loss,
+)
 
 
 def test_masked_velocity_loss_hand_value_and_padding():
@@ -80,7 +84,6 @@ def test_two_process_gloo_mmd_equals_one_process_on_the_concatenated_batch(tmp_p
     single = imq_mmd(z, torch.cat(priors), (0.5, 1.0, 2.0))
     single.backward()
     for rank in range(2):
-        value, grad = results[rank]
-        assert value == pytest.approx(single.item(), abs=1e-6)
+        assert results[rank][0] == pytest.approx(single.item(), abs=1e-6)
     grads = torch.tensor(results[0][1] + results[1][1])
     assert torch.allclose(grads, z.grad, atol=1e-6)

@@ -21,7 +21,9 @@ def cache_free_thoughts(model, inputs, num_slots):
         sequence = torch.cat([embs, *tau_hats, query], dim=1)
         new = torch.ones(batch, i + 1, dtype=torch.bool)
         seq_pad, seq_att = torch.cat([pad, new], 1), torch.cat([att, new], 1)  # each slot its own block
-        hidden, _ = model._vlm_pass(sequence, make_att_2d_masks(seq_pad, seq_att), torch.cumsum(seq_pad, 1) - 1, None)
+        hidden, _ = model._vlm_pass(
+            sequence, make_att_2d_masks(seq_pad, seq_att), torch.cumsum(seq_pad, 1) - 1, None
+        )
         tau = hidden[:, -1:].float()
         taus.append(tau)
         tau_hats.append(model.thoughts.decode(model.thoughts.encode(tau)))
@@ -134,7 +136,9 @@ def test_verify_loss_reaches_the_student_only_through_z():
     assert thoughts.slot_queries.grad.abs().sum() > 0
     assert all(p.grad.abs().sum() > 0 for p in thoughts.encoder.parameters())
     assert all(p.grad is None for p in policy.teacher.parameters())
-    assert all(p.grad is None for p in thoughts.decoder.parameters())  # the teacher decodes with its own psi_bar
+    assert all(
+        p.grad is None for p in thoughts.decoder.parameters()
+    )  # the teacher decodes with its own psi_bar
     assert policy.model.action_out_proj.weight.grad is None  # the student's expert is not on its path
     optimised = {id(p) for p in policy.get_optim_params()}
     assert not optimised & {id(p) for p in policy.teacher.parameters()}
@@ -183,7 +187,16 @@ def _keys(policy):
 @pytest.mark.parametrize(
     "switch, removed_prefixes, removed_losses",
     [
-        ("use_gaussian_latent", ("model.thoughts.encoder.", "model.thoughts.decoder.", "teacher.thoughts.encoder.", "teacher.thoughts.decoder."), {"wae_rec", "mmd"}),
+        (
+            "use_gaussian_latent",
+            (
+                "model.thoughts.encoder.",
+                "model.thoughts.decoder.",
+                "teacher.thoughts.encoder.",
+                "teacher.thoughts.decoder.",
+            ),
+            {"wae_rec", "mmd"},
+        ),
         ("use_chunk_causal_mask", (), set()),
         ("use_thoughts", ("model.thoughts.", "teacher."), {"wae_rec", "mmd", "verify"}),
         ("use_self_verification", ("teacher.",), {"verify"}),
@@ -254,7 +267,10 @@ def test_select_action_serves_the_queue_and_thinks_once_per_horizon():
 @pytest.mark.parametrize(
     "mutate, message",
     [
-        (lambda b: [b.pop(k) for k in list(b) if k.startswith("observation.images")], "image features are missing"),
+        (
+            lambda b: [b.pop(k) for k in list(b) if k.startswith("observation.images")],
+            "image features are missing",
+        ),
         (lambda b: b.pop("observation.language.tokens"), "CR preprocessor"),
         (lambda b: b["observation.language.tokens"].fill_(5000), "outside the model's vocabulary"),
     ],
@@ -342,4 +358,6 @@ def test_teacher_commits_all_codes_in_one_pass_as_if_one_by_one():
         for i in range(3):
             model.commit_codes(one_by_one, codes[:, i : i + 1])
         assert torch.equal(together.pad, one_by_one.pad)
-        assert torch.allclose(model.velocity(together, x_t, time), model.velocity(one_by_one, x_t, time), atol=1e-5)
+        assert torch.allclose(
+            model.velocity(together, x_t, time), model.velocity(one_by_one, x_t, time), atol=1e-5
+        )

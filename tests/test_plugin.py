@@ -37,7 +37,10 @@ def test_factory_builds_cr_from_dataset_metadata(tiny_dataset):
     repo_id, root = tiny_dataset
     assert get_policy_class("cr") is CRPolicy
     config = PreTrainedConfig.get_choice_class("cr")(
-        paligemma_variant="gemma_tiny", action_expert_variant="gemma_tiny", image_resolution=(32, 32), device="cpu"
+        paligemma_variant="gemma_tiny",
+        action_expert_variant="gemma_tiny",
+        image_resolution=(32, 32),
+        device="cpu",
     )
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     policy = make_policy(config, ds_meta=meta)

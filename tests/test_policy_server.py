@@ -50,7 +50,14 @@ def test_policy_server_serves_cr_action_chunks_over_grpc(tmp_path):
     save_checkpoint(tmp_path)
     port = free_port()
     server = subprocess.Popen(
-        [sys.executable, "-m", "lerobot_policy_cr.policy_server", "--host=127.0.0.1", f"--port={port}", "--fps=10"],
+        [
+            sys.executable,
+            "-m",
+            "lerobot_policy_cr.policy_server",
+            "--host=127.0.0.1",
+            f"--port={port}",
+            "--fps=10",
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -70,7 +77,9 @@ def test_policy_server_serves_cr_action_chunks_over_grpc(tmp_path):
             "task": "move the dot to the left goal",
         }
         timed = TimedObservation(timestamp=time.time(), timestep=0, observation=observation, must_go=True)
-        stub.SendObservations(send_bytes_in_chunks(pickle.dumps(timed), services_pb2.Observation, silent=True))
+        stub.SendObservations(
+            send_bytes_in_chunks(pickle.dumps(timed), services_pb2.Observation, silent=True)
+        )
         deadline = time.time() + 60
         reply = services_pb2.Empty()
         while not getattr(reply, "data", b"") and time.time() < deadline:

@@ -71,10 +71,18 @@ def test_save_load_round_trip_with_a_portable_tokenizer_name(tmp_path):
     loaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
     batch = raw_batch()
     a, b = preprocessor(dict(batch)), loaded(dict(batch))
-    for key in ("observation.language.tokens", "observation.language.attention_mask", "action", "observation.state"):
+    for key in (
+        "observation.language.tokens",
+        "observation.language.attention_mask",
+        "action",
+        "observation.state",
+    ):
         assert torch.equal(a[key], b[key])
     steps = json.loads(saved)["steps"]
-    assert [s["registry_name"] for s in steps][-3:-1] == ["cr_prepare_state_tokenizer_processor_step", "cr_tokenizer_processor"]
+    assert [s["registry_name"] for s in steps][-3:-1] == [
+        "cr_prepare_state_tokenizer_processor_step",
+        "cr_tokenizer_processor",
+    ]
 
 
 @pytest.mark.parametrize(
@@ -112,7 +120,9 @@ def test_packaged_tokenizer_covers_the_state_digits_and_unseen_words():
 
 
 def test_default_task_stands_in_for_an_empty_instruction(tokenizer_dir):
-    config = tiny_config(tokenizer_name=str(tokenizer_dir), tokenizer_max_length=48, default_task="push the T")
+    config = tiny_config(
+        tokenizer_name=str(tokenizer_dir), tokenizer_max_length=48, default_task="push the T"
+    )
     preprocessor, _ = make_cr_pre_post_processors(config, stats())
     batch = raw_batch()
     batch["task"] = ["", "press the button"]

@@ -13,9 +13,13 @@ def test_rtc_guidance_makes_the_delayed_prefix_follow_the_previous_chunk():
     noise = torch.randn(1, 16, 32)
     leftover = torch.randn(1, 12, ACTION_DIM)
     delay = 4
-    guided = policy.predict_action_chunk(batch, noise=noise, inference_delay=delay, prev_chunk_left_over=leftover)
+    guided = policy.predict_action_chunk(
+        batch, noise=noise, inference_delay=delay, prev_chunk_left_over=leftover
+    )
     policy.config.rtc_config.enabled = False
-    free = policy.predict_action_chunk(batch, noise=noise, inference_delay=delay, prev_chunk_left_over=leftover)
+    free = policy.predict_action_chunk(
+        batch, noise=noise, inference_delay=delay, prev_chunk_left_over=leftover
+    )
     guided_error = (guided[:, :delay] - leftover[:, :delay]).abs().mean()
     free_error = (free[:, :delay] - leftover[:, :delay]).abs().mean()
     assert guided_error < 0.2 * free_error

@@ -29,7 +29,14 @@ def test_lerobot_train_logs_cr_losses_saves_the_teacher_and_resumes(tiny_dataset
     for part in ("fm", "wae_rec", "mmd", "verify", "active_slots", "z_mean", "z_std"):
         values = [float(v) for v in re.findall(rf" {part}:(-?[0-9.]+)", straight_log)]
         assert len(values) == 6 and all(map(torch.isfinite, torch.tensor(values))), part
-    assert re.findall(r"active_slots:([0-9.]+)", straight_log) == ["1.000", "1.000", "2.000", "2.000", "2.000", "2.000"]
+    assert re.findall(r"active_slots:([0-9.]+)", straight_log) == [
+        "1.000",
+        "1.000",
+        "2.000",
+        "2.000",
+        "2.000",
+        "2.000",
+    ]
 
     final = output / "checkpoints" / "000006" / "pretrained_model"
     assert (final / "teacher.safetensors").is_file()
@@ -43,7 +50,9 @@ def test_lerobot_train_logs_cr_losses_saves_the_teacher_and_resumes(tiny_dataset
     config = resumed / "checkpoints" / "000003" / "pretrained_model" / "train_config.json"
     config.write_text(config.read_text().replace(str(output), str(resumed)))
     resumed_log = run_cli("lerobot-train", "--resume=true", f"--config_path={config}", cwd=tmp_path)
-    straight_parts, resumed_parts = (re.findall(r"step:(\d+) .*?( fm:.*)", log) for log in (straight_log, resumed_log))
+    straight_parts, resumed_parts = (
+        re.findall(r"step:(\d+) .*?( fm:.*)", log) for log in (straight_log, resumed_log)
+    )
     assert len(resumed_parts) == 3
     assert straight_parts[3:] == resumed_parts  # steps 4-6, every loss part as logged
     again = resumed / "checkpoints" / "000006" / "pretrained_model"

@@ -50,7 +50,12 @@ def tiny_batch(config: CRConfig, batch_size: int = 2, seed: int = 0) -> dict:
 
 def model_inputs(policy, batch):
     images, img_masks = policy._preprocess_images(batch)
-    return images, img_masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+    return (
+        images,
+        img_masks,
+        batch["observation.language.tokens"],
+        batch["observation.language.attention_mask"],
+    )
 
 
 def run_cli(name: str, *args: str, cwd, expect_success: bool = True) -> str:
