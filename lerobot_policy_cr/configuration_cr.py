@@ -25,6 +25,10 @@ class CRConfig(PI05Config):
     n_action_steps: int = 16
     action_chunk_len: int = 4
 
+    # Dataset frames between consecutive actions of a horizon, for a policy queried below the
+    # recording rate (a 30 fps dataset run at 10 Hz: 3): H actions then span H * stride / fps s.
+    action_stride: int = 1
+
     # Continuous thoughts: N_tau slots, each coded into a d_z-dimensional Gaussian latent.
     num_thought_slots: int = 2
     latent_dim: int = 128
@@ -84,6 +88,10 @@ class CRConfig(PI05Config):
                 f"policy.chunk_size={self.chunk_size} (H) is not divisible by policy.action_chunk_len="
                 f"{self.action_chunk_len} (C): H = K * C needs a whole number K of chunks"
             )
+        if self.action_stride < 1:
+            raise ValueError(
+                f"policy.action_stride={self.action_stride} must be >= 1 (dataset frames per action)"
+            )
         if self.num_thought_slots < 1:
             raise ValueError(
                 f"policy.num_thought_slots={self.num_thought_slots}: use >= 1, or policy.use_thoughts=false "
@@ -137,6 +145,17 @@ class CRConfig(PI05Config):
         if step < start:
             return 0
         return min(self.num_thought_slots, 1 + (step - start) * self.num_thought_slots // (end - start))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return [i * self.action_stride for i in range(self.chunk_size)]
+
+    def set_dataset_feature_metadata(self, features: dict) -> None:
+        """Called by LeRobot's make_policy: read the action's joint names from dict-style
+        `names` too ({"axes": [...]}, the AgiBot-World layout), for `relative_exclude_joints`."""
+        names = features.get(ACTION, {}).get("names")
+        if isinstance(names, dict):
+            self.action_feature_names = [name for group in names.values() for name in group]
 
     def validate_features(self) -> None:
         super().validate_features()

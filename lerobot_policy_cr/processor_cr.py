@@ -1,10 +1,11 @@
 """CR's processors: π0.5's pipeline with the tokenizer taken from `policy.tokenizer_name`.
 
 raw -> rename -> batch dim -> relative actions -> QUANTILES normalise -> state-in-prompt ->
-tokenise -> device; and back: unnormalise -> absolute actions -> cpu (π0.5's order).
+tokenise -> device; and back: unnormalise -> exact constant dims -> absolute actions -> cpu
+(π0.5's order, plus the constant dims).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -21,7 +22,7 @@ from lerobot.processor import (
     make_default_policy_processor_steps,
     make_policy_processor_pipelines,
 )
-from lerobot.utils.constants import OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .configuration_cr import CRConfig
 from .tiny_tokenizer import load_tokenizer
@@ -82,6 +83,42 @@ class CRPrepareStateTokenizerProcessorStep(Pi05PrepareStateTokenizerProcessorSte
         }
 
 
+@ProcessorStepRegistry.register(name="cr_constant_action_dims_processor")
+@dataclass
+class ConstantActionDimsProcessorStep(ProcessorStep):
+    """Write back the exact value of action dims that are constant in the dataset (min == max,
+    e.g. HSR's zero padding dims): QUANTILES unnormalisation of such a dim gives
+    q01 + (y + 1) * eps / 2, close to but not the constant."""
+
+    dims: list[int] = field(default_factory=list)
+    values: list[float] = field(default_factory=list)
+
+    @classmethod
+    def from_stats(cls, action_stats: dict | None) -> "ConstantActionDimsProcessorStep":
+        if not action_stats or "min" not in action_stats or "max" not in action_stats:
+            return cls()
+        low, high = (
+            torch.as_tensor(action_stats["min"]).flatten(),
+            torch.as_tensor(action_stats["max"]).flatten(),
+        )
+        dims = torch.nonzero(low == high).flatten().tolist()
+        return cls(dims=dims, values=low[dims].tolist())
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        action = transition.get(TransitionKey.ACTION)
+        if not self.dims or not isinstance(action, torch.Tensor):
+            return transition
+        action = action.clone()
+        action[..., self.dims] = torch.tensor(self.values, dtype=action.dtype, device=action.device)
+        return {**transition, TransitionKey.ACTION: action}
+
+    def get_config(self) -> dict[str, Any]:
+        return {"dims": self.dims, "values": self.values}
+
+    def transform_features(self, features):
+        return features
+
+
 def make_cr_pre_post_processors(
     config: CRConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
@@ -113,6 +150,7 @@ def make_cr_pre_post_processors(
     ]
     output_steps: list[ProcessorStep] = [
         steps.unnormalize,
+        ConstantActionDimsProcessorStep.from_stats((dataset_stats or {}).get(ACTION)),
         AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
         steps.to_cpu,
     ]

@@ -82,3 +82,17 @@ def test_curriculum_schedule():
     ]
     assert tiny_config(thought_curriculum_steps=(0, 0)).active_thought_slots(0) == 2
     assert tiny_config(use_thoughts=False).active_thought_slots(10**6) == 0
+
+
+def test_action_stride_spaces_the_horizon_in_dataset_frames():
+    assert tiny_config().action_delta_indices == list(range(16))
+    assert tiny_config(action_stride=3).action_delta_indices == [3 * i for i in range(16)]
+    with pytest.raises(ValueError, match="action_stride=0"):
+        tiny_config(action_stride=0)
+
+
+def test_dict_style_action_names_give_joint_names():
+    config = tiny_config()
+    names = {"axes": ["left_joint_0", "left_gripper", "right_joint_0"]}
+    config.set_dataset_feature_metadata({"action": {"dtype": "float32", "shape": (3,), "names": names}})
+    assert config.action_feature_names == names["axes"]

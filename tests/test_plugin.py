@@ -2,6 +2,7 @@ import importlib.metadata
 import subprocess
 import sys
 
+import torch
 from lerobot.configs import PreTrainedConfig
 from lerobot.datasets import LeRobotDatasetMetadata
 from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors
@@ -49,3 +50,23 @@ def test_factory_builds_cr_from_dataset_metadata(tiny_dataset):
     assert list(policy.config.image_features) == ["observation.images.top"]
     preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=meta.stats)
     assert type(preprocessor.steps[-2]).__name__ == "CRTokenizerProcessorStep"
+
+
+def test_action_stride_reads_every_stride_th_frame_of_the_dataset(tiny_dataset):
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from tiny import tiny_config
+
+    repo_id, root = tiny_dataset
+    deltas = resolve_delta_timestamps(
+        tiny_config(action_stride=2), LeRobotDatasetMetadata(repo_id, root=root)
+    )
+    assert deltas["action"][:3] == [0.0, 0.2, 0.4]  # 10 fps, every 2nd frame: H = 16 spans 3.2 s
+    strided, frames = (
+        LeRobotDataset(repo_id, root=root, delta_timestamps=deltas),
+        LeRobotDataset(repo_id, root=root),
+    )
+    item = strided[0]
+    for i in range(12):  # episodes have 24 frames: actions 0, 2, ..., 22, then padding
+        assert torch.equal(item["action"][i], frames[2 * i]["action"])
+    assert item["action_is_pad"].tolist() == [False] * 12 + [True] * 4

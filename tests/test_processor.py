@@ -130,3 +130,32 @@ def test_default_task_stands_in_for_an_empty_instruction(tokenizer_dir):
     decode = preprocessor.steps[-2].input_tokenizer.decode
     assert decode(tokens[0], skip_special_tokens=True).startswith("Task: push the T, State: ")
     assert decode(tokens[1], skip_special_tokens=True).startswith("Task: press the button, State: ")
+
+
+def test_dataset_constant_action_dims_come_back_exactly(tokenizer_dir):
+    action_stats = stats()["action"] | {
+        "min": torch.tensor([-2.0, 0.0, -1.0]),
+        "max": torch.tensor([4.0, 0.0, 3.0]),
+    }
+    action_stats |= {"q01": torch.tensor([-1.0, 0.0, -1.0]), "q99": torch.tensor([3.0, 0.0, 3.0])}
+    _, postprocessor = make_cr_pre_post_processors(
+        tiny_config(tokenizer_name=str(tokenizer_dir)), stats() | {"action": action_stats}
+    )
+    predicted = torch.randn(2, 16, ACTION_DIM)
+    actions = postprocessor(predicted)
+    assert actions[..., 1].eq(0.0).all()  # the zero dim is exactly zero, not 0 + (y + 1) * eps / 2
+    assert torch.allclose(actions[..., 0], (predicted[..., 0] + 1) * 2 - 1)
+
+
+def test_constant_dims_step_round_trips(tmp_path, tokenizer_dir):
+    action_stats = stats()["action"] | {
+        "min": torch.tensor([0.0, 5.0, -1.0]),
+        "max": torch.tensor([0.0, 5.0, 3.0]),
+    }
+    _, postprocessor = make_cr_pre_post_processors(
+        tiny_config(tokenizer_name=str(tokenizer_dir)), stats() | {"action": action_stats}
+    )
+    postprocessor.save_pretrained(tmp_path)
+    loaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_postprocessor.json")
+    step = next(s for s in loaded.steps if type(s).__name__ == "ConstantActionDimsProcessorStep")
+    assert (step.dims, step.values) == ([0, 1], [0.0, 5.0])
