@@ -158,6 +158,11 @@ class CRConfig(PI05Config):
             self.action_feature_names = [name for group in names.values() for name in group]
 
     def validate_features(self) -> None:
+        if self.output_features and ACTION not in self.output_features:
+            raise ValueError(
+                f"CR predicts the dataset's '{ACTION}' feature, which this dataset lacks (action-like keys: "
+                f"{sorted(self.output_features)}); `python -m lerobot_policy_cr.check_dataset` shows the layout"
+            )
         super().validate_features()
         for key, limit, name in (
             (ACTION, self.max_action_dim, "max_action_dim"),

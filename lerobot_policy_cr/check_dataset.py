@@ -1,0 +1,114 @@
+"""Print how CR will read a LeRobotDataset, before a long training run.
+
+    python -m lerobot_policy_cr.check_dataset <repo_id> [--root <dir>] [--action-stride 3]
+
+Cameras and their resize, state and action dims with their padding to max_*_dim, keys CR does
+not use, constant action dims, whether the QUANTILES statistics are there, the horizon in
+seconds for the action stride, and the tasks. It reads only the dataset's meta/ files.
+"""
+
+import argparse
+
+from lerobot.datasets import LeRobotDatasetMetadata
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from .configuration_cr import CRConfig
+
+QUANTILE_FIX = (
+    "python -m lerobot.scripts.augment_dataset_quantile_stats --repo-id={repo_id} --root=<dataset root>"
+)
+
+
+def _names(feature: dict) -> list[str]:
+    names = feature.get("names") or []
+    return [n for group in names.values() for n in group] if isinstance(names, dict) else list(names)
+
+
+def describe(meta: LeRobotDatasetMetadata, config: CRConfig) -> list[str]:
+    """The report, one line per fact; lines starting with "!" need the user's attention."""
+    features, stats = meta.features, meta.stats or {}
+    lines = [
+        f"dataset {meta.repo_id}: {meta.fps} fps, {meta.total_episodes} episodes, {meta.total_frames} frames"
+    ]
+    cameras = [k for k, f in features.items() if f["dtype"] in ("image", "video")]
+    side = config.image_resolution[0]
+    lines.append(
+        f"cameras ({len(cameras)}, + {config.empty_cameras} empty): each resized with padding to {side}x{side}"
+    )
+    lines += [
+        f"  {k}: {features[k]['shape'][0]}x{features[k]['shape'][1]} {features[k]['dtype']}" for k in cameras
+    ]
+    for key, limit, name in (
+        (OBS_STATE, config.max_state_dim, "max_state_dim"),
+        (ACTION, config.max_action_dim, "max_action_dim"),
+    ):
+        if key not in features:
+            lines.append(f"! no '{key}' feature: CR needs one")
+            continue
+        dim = features[key]["shape"][0]
+        fits = (
+            f"padded to {limit} ({name})"
+            if dim <= limit
+            else f"! exceeds {name}={limit}: pass --policy.{name}={dim}"
+        )
+        lines.append(f"{key}: {dim} dims, {fits}; names: {', '.join(_names(features[key])) or 'none'}")
+    unused = [
+        k for k, f in features.items()
+        if k.startswith(("observation.", "action")) and k not in (OBS_STATE, ACTION) and f["dtype"] not in ("image", "video")
+    ]  # fmt: skip
+    if unused:
+        lines.append(
+            f"! not used by CR (only '{OBS_STATE}' enters the prompt, only '{ACTION}' is predicted): {', '.join(unused)}"
+        )
+    action_stats = stats.get(ACTION, {})
+    if "min" in action_stats and "max" in action_stats:
+        constant = [
+            i
+            for i, (lo, hi) in enumerate(zip(action_stats["min"], action_stats["max"], strict=True))
+            if lo == hi
+        ]
+        if constant:
+            lines.append(f"action dims constant in the data (returned exactly): {constant}")
+    for key in (OBS_STATE, ACTION):
+        missing = [q for q in ("q01", "q99") if q not in stats.get(key, {})]
+        if missing:
+            lines.append(
+                f"! '{key}' lacks {'/'.join(missing)} for QUANTILES normalisation: {QUANTILE_FIX.format(repo_id=meta.repo_id)}"
+            )
+        else:
+            lines.append(f"'{key}' has q01/q99 for QUANTILES normalisation")
+    span = config.chunk_size * config.action_stride / meta.fps
+    lines.append(
+        f"horizon: H={config.chunk_size} actions, stride {config.action_stride} frame(s): {span:.2f} s of data; "
+        f"policy rate {meta.fps / config.action_stride:g} Hz"
+    )
+    lines.append(f"tasks ({len(meta.tasks)}): " + "; ".join(str(t) for t in list(meta.tasks.index)[:8]))
+    return lines
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("repo_id")
+    parser.add_argument("--root", default=None, help="local dataset directory (else the Hub cache)")
+    parser.add_argument("--action-stride", type=int, default=1)
+    parser.add_argument("--chunk-size", type=int, default=16)
+    parser.add_argument("--max-state-dim", type=int, default=32)
+    parser.add_argument("--max-action-dim", type=int, default=32)
+    parser.add_argument("--empty-cameras", type=int, default=0)
+    args = parser.parse_args(argv)
+    config = CRConfig(
+        action_stride=args.action_stride,
+        chunk_size=args.chunk_size,
+        n_action_steps=args.chunk_size,
+        max_state_dim=args.max_state_dim,
+        max_action_dim=args.max_action_dim,
+        empty_cameras=args.empty_cameras,
+        device="cpu",
+    )
+    print("\n".join(describe(LeRobotDatasetMetadata(args.repo_id, root=args.root), config)))
+
+
+if __name__ == "__main__":
+    main()
