@@ -77,6 +77,13 @@ def describe(meta: LeRobotDatasetMetadata, config: CRConfig) -> list[str]:
             )
         else:
             lines.append(f"'{key}' has q01/q99 for QUANTILES normalisation")
+            values = stats[key]
+            degenerate = [
+                i for i, (q01, q99, lo, hi) in enumerate(zip(values["q01"], values["q99"], values["min"], values["max"], strict=True))
+                if q99 - q01 <= 1e-6 < hi - lo
+            ]  # fmt: skip
+            if degenerate:
+                lines.append(f"  dims {degenerate} have q01 == q99 but vary: CR normalises them with min/max")
     span = config.chunk_size * config.action_stride / meta.fps
     lines.append(
         f"horizon: H={config.chunk_size} actions, stride {config.action_stride} frame(s): {span:.2f} s of data; "

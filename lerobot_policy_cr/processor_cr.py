@@ -5,6 +5,7 @@ tokenise -> device; and back: unnormalise -> exact constant dims -> absolute act
 (π0.5's order, plus the constant dims).
 """
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -119,6 +120,33 @@ class ConstantActionDimsProcessorStep(ProcessorStep):
         return features
 
 
+def repair_degenerate_quantiles(stats: dict | None) -> dict | None:
+    """Stats whose q01 == q99 on a dim that does vary (max > min) get that dim's min/max instead.
+
+    LeRobot aggregates per-episode quantiles, so a dim that is constant within each episode but
+    differs between episodes (TX-G2's head and waist) ends with q01 == q99 < max - min, and
+    QUANTILES normalisation then divides by eps (losses of 1e14). Truly constant dims
+    (min == max) are kept: they normalise to -1 and `ConstantActionDimsProcessorStep` returns
+    their value exactly.
+    """
+    if not stats:
+        return stats
+    repaired = dict(stats)
+    for key in (OBS_STATE, ACTION):
+        values = stats.get(key, {})
+        if not all(q in values for q in ("q01", "q99", "min", "max")):
+            continue
+        q01, q99, low, high = (torch.as_tensor(values[q], dtype=torch.float32) for q in ("q01", "q99", "min", "max"))
+        degenerate = (q99 - q01 <= 1e-6) & (high - low > 1e-6)
+        if degenerate.any():
+            logging.warning(
+                "CR: '%s' dims %s have q01 == q99 but vary between episodes: normalising them with min/max",
+                key, torch.nonzero(degenerate).flatten().tolist(),
+            )  # fmt: skip
+            repaired[key] = {**values, "q01": torch.where(degenerate, low, q01), "q99": torch.where(degenerate, high, q99)}
+    return repaired
+
+
 def make_cr_pre_post_processors(
     config: CRConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
@@ -131,6 +159,7 @@ def make_cr_pre_post_processors(
         exclude_joints=config.relative_exclude_joints,
         action_names=config.action_feature_names,
     )
+    dataset_stats = repair_degenerate_quantiles(dataset_stats)
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,

@@ -159,3 +159,20 @@ def test_constant_dims_step_round_trips(tmp_path, tokenizer_dir):
     loaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_postprocessor.json")
     step = next(s for s in loaded.steps if type(s).__name__ == "ConstantActionDimsProcessorStep")
     assert (step.dims, step.values) == ([0, 1], [0.0, 5.0])
+
+
+def test_quantiles_of_dims_constant_within_episodes_are_repaired(tokenizer_dir):
+    from lerobot_policy_cr.processor_cr import repair_degenerate_quantiles
+
+    action = {
+        "q01": torch.tensor([-1.0, 0.1, 0.0]),
+        "q99": torch.tensor([1.0, 0.1, 0.0]),
+        "min": torch.tensor([-2.0, -0.5, 0.0]),
+        "max": torch.tensor([2.0, 0.5, 0.0]),
+    }
+    repaired = repair_degenerate_quantiles(stats() | {"action": action})["action"]
+    assert repaired["q01"].tolist() == [-1.0, -0.5, 0.0] and repaired["q99"].tolist() == [1.0, 0.5, 0.0]
+    preprocessor, _ = make_cr_pre_post_processors(tiny_config(tokenizer_name=str(tokenizer_dir)), stats() | {"action": action})
+    batch = raw_batch()
+    batch["action"] = torch.tensor([0.0, 0.5, 0.0]).expand(2, 16, 3).clone()
+    assert torch.allclose(preprocessor(batch)["action"][0, 0], torch.tensor([0.0, 1.0, -1.0]))
