@@ -1,10 +1,13 @@
 """Print how CR will read a LeRobotDataset, before a long training run.
 
-    python -m lerobot_policy_cr.check_dataset <repo_id> [--root <dir>] [--action-stride 3]
+    python -m lerobot_policy_cr.check_dataset <repo_id> [--root <dir>] [--action-stride 3] [--repair-quantiles]
 
 Cameras and their resize, state and action dims with their padding to max_*_dim, keys CR does
 not use, constant action dims, whether the QUANTILES statistics are there, the horizon in
-seconds for the action stride, and the tasks. It reads only the dataset's meta/ files.
+seconds for the action stride, and the tasks. It reads only the dataset's meta/ files;
+--repair-quantiles writes min/max into the q01/q99 of dims whose quantiles are degenerate
+(`repair_degenerate_quantiles`) in meta/stats.json, so that every pipeline that reads the
+dataset's stats (π0.5's processors of a `lerobot/pi05_base` warm start included) gets them.
 """
 
 import argparse
@@ -12,7 +15,10 @@ import argparse
 from lerobot.datasets import LeRobotDatasetMetadata
 from lerobot.utils.constants import ACTION, OBS_STATE
 
+from lerobot.datasets.io_utils import write_stats
+
 from .configuration_cr import CRConfig
+from .processor_cr import repair_degenerate_quantiles
 
 QUANTILE_FIX = (
     "python -m lerobot.scripts.augment_dataset_quantile_stats --repo-id={repo_id} --root=<dataset root>"
@@ -104,6 +110,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-state-dim", type=int, default=32)
     parser.add_argument("--max-action-dim", type=int, default=32)
     parser.add_argument("--empty-cameras", type=int, default=0)
+    parser.add_argument("--repair-quantiles", action="store_true", help="fix degenerate q01/q99 in meta/stats.json")
     args = parser.parse_args(argv)
     config = CRConfig(
         action_stride=args.action_stride,
@@ -114,7 +121,12 @@ def main(argv: list[str] | None = None) -> None:
         empty_cameras=args.empty_cameras,
         device="cpu",
     )
-    print("\n".join(describe(LeRobotDatasetMetadata(args.repo_id, root=args.root), config)))
+    meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+    if args.repair_quantiles:
+        write_stats(repair_degenerate_quantiles(meta.stats), meta.root)
+        meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+        print(f"repaired degenerate q01/q99 in {meta.root / 'meta' / 'stats.json'}")
+    print("\n".join(describe(meta, config)))
 
 
 if __name__ == "__main__":

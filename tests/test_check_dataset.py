@@ -1,11 +1,14 @@
+import sys
+
 import numpy as np
 import pytest
+from conftest import EXAMPLES
 from lerobot.configs.types import FeatureType, PolicyFeature
-from lerobot.datasets import LeRobotDataset
+from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+from tiny import tiny_config
 
 from lerobot_policy_cr import CRConfig
 from lerobot_policy_cr.check_dataset import describe, main
-from tiny import tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -79,3 +82,15 @@ def test_a_dataset_without_action_is_a_clear_error():
     config = tiny_config(output_features={"action.relative": PolicyFeature(FeatureType.ACTION, (3,))})
     with pytest.raises(ValueError, match="lacks"):
         config.validate_features()
+
+
+def test_repair_quantiles_rewrites_the_datasets_stats(tmp_path):
+    sys.path.insert(0, str(EXAMPLES))
+    import robot_datasets
+
+    dataset = robot_datasets.make_tx_g2(tmp_path / "g2", steps=6, image_size=(8, 8))
+    before = "\n".join(describe(dataset.meta, CRConfig(device="cpu")))
+    assert "dims [16, 17, 18, 19] have q01 == q99 but vary" in before
+    main([dataset.repo_id, "--root", str(dataset.root), "--repair-quantiles"])
+    after = "\n".join(describe(LeRobotDatasetMetadata(dataset.repo_id, root=dataset.root), CRConfig(device="cpu")))
+    assert "q01 == q99" not in after
