@@ -23,7 +23,16 @@ from pathlib import Path
 import numpy as np
 from lerobot.datasets import LeRobotDataset
 
-HSR_JOINTS = ["arm_lift", "arm_flex", "arm_roll", "wrist_flex", "wrist_roll", "hand_motor", "head_pan", "head_tilt"]
+HSR_JOINTS = [
+    "arm_lift",
+    "arm_flex",
+    "arm_roll",
+    "wrist_flex",
+    "wrist_roll",
+    "hand_motor",
+    "head_pan",
+    "head_tilt",
+]
 HSR_ACTIONS = [
     *(f"{j}_diff" for j in HSR_JOINTS[:5]), "gripper_relative", "head_pan_diff", "head_tilt_diff",
     "base_x", "base_y", "base_t_relative",
@@ -52,7 +61,11 @@ def _padded(names: list[str], size: int = 32) -> list[str]:
 
 
 def _camera(shape, video: bool) -> dict:
-    return {"dtype": "video" if video else "image", "shape": (*shape, 3), "names": ["height", "width", "channel"]}
+    return {
+        "dtype": "video" if video else "image",
+        "shape": (*shape, 3),
+        "names": ["height", "width", "channel"],
+    }
 
 
 def hsr_features(image_size=(480, 640), with_extra_keys: bool = False) -> dict:
@@ -82,11 +95,15 @@ def tx_g2_features(image_size=(480, 640)) -> dict:
 
 def _frames(features: dict, rng: np.random.Generator) -> dict:
     return {
-        k: rng.integers(0, 255, f["shape"], dtype=np.uint8) for k, f in features.items() if f["dtype"] in ("image", "video")
+        k: rng.integers(0, 255, f["shape"], dtype=np.uint8)
+        for k, f in features.items()
+        if f["dtype"] in ("image", "video")
     }
 
 
-def make_hsr(root, episodes=2, steps=12, image_size=(480, 640), with_extra_keys=False, seed=0) -> LeRobotDataset:
+def make_hsr(
+    root, episodes=2, steps=12, image_size=(480, 640), with_extra_keys=False, seed=0
+) -> LeRobotDataset:
     features = hsr_features(image_size, with_extra_keys)
     dataset = _create("local/hsr_synthetic", 10, features, root, robot_type="hsr")
     rng = np.random.default_rng(seed)
@@ -126,7 +143,9 @@ def make_tx_g2(root, episodes=2, steps=24, image_size=(480, 640), seed=0) -> LeR
             action[arm] += rng.normal(0, 0.05, 7).astype(np.float32)
             action[14 if side == "left" else 15] = rng.uniform(0, 1)  # that arm's gripper
             task = f"{TX_G2_TASKS[episode % len(TX_G2_TASKS)]} (object on the {side})"
-            dataset.add_frame({**_frames(features, rng), "observation.state": state.copy(), "action": action, "task": task})
+            dataset.add_frame(
+                {**_frames(features, rng), "observation.state": state.copy(), "action": action, "task": task}
+            )
             state = action
         dataset.save_episode()
     dataset.finalize()
@@ -138,17 +157,23 @@ def _create(repo_id, fps, features, root, robot_type) -> LeRobotDataset:
     if root.exists():
         shutil.rmtree(root)
     use_videos = any(f["dtype"] == "video" for f in features.values())
-    return LeRobotDataset.create(repo_id, fps=fps, features=features, root=root, robot_type=robot_type, use_videos=use_videos)
+    return LeRobotDataset.create(
+        repo_id, fps=fps, features=features, root=root, robot_type=robot_type, use_videos=use_videos
+    )
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("layout", choices=["hsr", "tx_g2"])
     parser.add_argument("--root", required=True)
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--steps", type=int, default=None, help="frames per episode (hsr 12, tx_g2 24)")
     parser.add_argument("--image-size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
-    parser.add_argument("--with-extra-keys", action="store_true", help="hsr: action.absolute/.relative, wrench, pose")
+    parser.add_argument(
+        "--with-extra-keys", action="store_true", help="hsr: action.absolute/.relative, wrench, pose"
+    )
     args = parser.parse_args()
     size = tuple(args.image_size)
     if args.layout == "hsr":

@@ -110,7 +110,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-state-dim", type=int, default=32)
     parser.add_argument("--max-action-dim", type=int, default=32)
     parser.add_argument("--empty-cameras", type=int, default=0)
-    parser.add_argument("--repair-quantiles", action="store_true", help="fix degenerate q01/q99 in meta/stats.json")
+    parser.add_argument(
+        "--repair-quantiles", action="store_true", help="fix degenerate q01/q99 in meta/stats.json"
+    )
     args = parser.parse_args(argv)
     config = CRConfig(
         action_stride=args.action_stride,

@@ -136,14 +136,20 @@ def repair_degenerate_quantiles(stats: dict | None) -> dict | None:
         values = stats.get(key, {})
         if not all(q in values for q in ("q01", "q99", "min", "max")):
             continue
-        q01, q99, low, high = (torch.as_tensor(values[q], dtype=torch.float32) for q in ("q01", "q99", "min", "max"))
+        q01, q99, low, high = (
+            torch.as_tensor(values[q], dtype=torch.float32) for q in ("q01", "q99", "min", "max")
+        )
         degenerate = (q99 - q01 <= 1e-6) & (high - low > 1e-6)
         if degenerate.any():
             logging.warning(
                 "CR: '%s' dims %s have q01 == q99 but vary between episodes: normalising them with min/max",
                 key, torch.nonzero(degenerate).flatten().tolist(),
             )  # fmt: skip
-            repaired[key] = {**values, "q01": torch.where(degenerate, low, q01), "q99": torch.where(degenerate, high, q99)}
+            repaired[key] = {
+                **values,
+                "q01": torch.where(degenerate, low, q01),
+                "q99": torch.where(degenerate, high, q99),
+            }
     return repaired
 
 

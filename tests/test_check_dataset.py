@@ -92,5 +92,7 @@ def test_repair_quantiles_rewrites_the_datasets_stats(tmp_path):
     before = "\n".join(describe(dataset.meta, CRConfig(device="cpu")))
     assert "dims [16, 17, 18, 19] have q01 == q99 but vary" in before
     main([dataset.repo_id, "--root", str(dataset.root), "--repair-quantiles"])
-    after = "\n".join(describe(LeRobotDatasetMetadata(dataset.repo_id, root=dataset.root), CRConfig(device="cpu")))
+    after = "\n".join(
+        describe(LeRobotDatasetMetadata(dataset.repo_id, root=dataset.root), CRConfig(device="cpu"))
+    )
     assert "q01 == q99" not in after

@@ -96,3 +96,9 @@ def test_dict_style_action_names_give_joint_names():
     names = {"axes": ["left_joint_0", "left_gripper", "right_joint_0"]}
     config.set_dataset_feature_metadata({"action": {"dtype": "float32", "shape": (3,), "names": names}})
     assert config.action_feature_names == names["axes"]
+    from lerobot.processor import RelativeActionsProcessorStep
+
+    step = RelativeActionsProcessorStep(
+        enabled=True, exclude_joints=config.relative_exclude_joints, action_names=config.action_feature_names
+    )
+    assert step._build_mask(3) == [True, False, True]  # the gripper stays absolute

@@ -172,7 +172,9 @@ def test_quantiles_of_dims_constant_within_episodes_are_repaired(tokenizer_dir):
     }
     repaired = repair_degenerate_quantiles(stats() | {"action": action})["action"]
     assert repaired["q01"].tolist() == [-1.0, -0.5, 0.0] and repaired["q99"].tolist() == [1.0, 0.5, 0.0]
-    preprocessor, _ = make_cr_pre_post_processors(tiny_config(tokenizer_name=str(tokenizer_dir)), stats() | {"action": action})
+    preprocessor, _ = make_cr_pre_post_processors(
+        tiny_config(tokenizer_name=str(tokenizer_dir)), stats() | {"action": action}
+    )
     batch = raw_batch()
     batch["action"] = torch.tensor([0.0, 0.5, 0.0]).expand(2, 16, 3).clone()
     assert torch.allclose(preprocessor(batch)["action"][0, 0], torch.tensor([0.0, 1.0, -1.0]))

@@ -4,7 +4,6 @@ import re
 import sys
 
 import pytest
-import torch
 from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 
