@@ -61,6 +61,7 @@ def test_policy_server_serves_cr_action_chunks_over_grpc(tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        cwd=tmp_path,  # LeRobot's server writes logs/ into its working directory
     )
     try:
         channel = grpc.insecure_channel(f"127.0.0.1:{port}")
