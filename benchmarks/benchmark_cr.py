@@ -215,9 +215,9 @@ def measure(configs: dict[str, tuple[str, CRConfig]], args) -> dict[str, dict]:
     return {name: {"infer_s": infer[name], "train_s": train[name]} for name in configs}
 
 
-def cpu_peak_rss(model: str, size: str, args) -> float:
+def cpu_peak_rss(model: str, size: str, args, point: dict | None = None) -> float:
     """Peak RSS (MiB) of a fresh process that builds `model` and runs training steps."""
-    probe = json.dumps({"model": model, "size": size, "steps": args.warmup + args.train_repeats})
+    probe = json.dumps({"model": model, "size": size, "point": point or {}, "steps": args.warmup + args.train_repeats})
     # glibc then maps large blocks and returns them when freed, so RSS follows live memory
     # (repeatable to 0.1 MiB; with its default arenas the peak varies by +-50 MiB run to run).
     env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_ARENA_MAX": "1"}
@@ -228,7 +228,7 @@ def cpu_peak_rss(model: str, size: str, args) -> float:
 
 
 def rss_probe(spec: dict) -> None:
-    config = cr_config(spec["size"])
+    config = cr_config(spec["size"], **spec["point"])
     runner = build(spec["model"], config)
     train, _ = steps(spec["model"], runner, config, 4)
     for _ in range(spec["steps"]):
