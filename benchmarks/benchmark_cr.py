@@ -302,7 +302,7 @@ def main():
     )
     parser.add_argument("--sizes", nargs="+", default=["tiny", "bench"], choices=sorted(SIZES))
     parser.add_argument("--warmup", type=int, default=1)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=20, help="inference calls timed per model")
     parser.add_argument("--train-repeats", type=int, default=3)
     parser.add_argument("--no-scaling", action="store_true", help="skip the N_tau / H / camera grid")
     parser.add_argument("--output", default=str(Path(__file__).with_name("results.json")))

@@ -61,8 +61,7 @@ def model_card(config: CRConfig, train_config=None, dataset_meta=None) -> ModelC
     body = f"""
 # Continuous Reasoning (CR) policy
 
-A [Continuous Reasoning for Vision-Language-Action](https://github.com/huggingface/lerobot) policy
-(π0.5 backbone with continuous-thought slots, a WAE Gaussian latent, a chunk-causal flow-matching
+A *Continuous Reasoning for Vision-Language-Action* policy (Wu, Matsushima, Ota, AIRoA 2026; π0.5 backbone with continuous-thought slots, a WAE Gaussian latent, a chunk-causal flow-matching
 action expert and EMA self-verification), trained with LeRobot and the `lerobot_policy_cr` plugin.
 The repo holds the inference artefact (the student; the EMA teacher stays in the training checkpoint).
 
