@@ -273,10 +273,14 @@ def scaling(size: str, args) -> list[dict]:
         rows = measure(
             {"cr": ("cr", cr_config(size, **point)), "pi05": ("pi05", cr_config(size, **baseline))}, quick
         )
-        ratios = {f"{k}_ratio": rows["cr"][k] / rows["pi05"][k] for k in ("infer_s", "train_s")}
+        if "peak_mib" not in rows["cr"]:  # on CPU: a fresh process per model
+            rows["cr"]["peak_mib"] = cpu_peak_rss("cr", size, quick, point)
+            rows["pi05"]["peak_mib"] = cpu_peak_rss("pi05", size, quick, baseline)
+        ratios = {f"{k}_ratio": rows["cr"][k] / rows["pi05"][k] for k in ("infer_s", "train_s", "peak_mib")}
         out.append({"point": point, **rows, **ratios})
         print(
-            f"  {point}: infer {ratios['infer_s_ratio']:.3f}x  train {ratios['train_s_ratio']:.3f}x",
+            f"  {point}: infer {ratios['infer_s_ratio']:.3f}x  train {ratios['train_s_ratio']:.3f}x  "
+            f"peak {ratios['peak_mib_ratio']:.3f}x",
             flush=True,
         )
     return out
