@@ -30,12 +30,11 @@ CARD_FIELDS = (
 
 def training_command(train_config) -> str:
     """The lerobot-train call that reproduces the run from its uploaded train_config.json."""
-    return (
-        "lerobot-train --config_path=train_config.json"
-        if train_config is None
-        else f"lerobot-train --config_path=train_config.json  # policy.type=cr, dataset.repo_id="
-        f"{train_config.dataset.repo_id}, steps={train_config.steps}, batch_size={train_config.batch_size}"
-    )
+    command = "lerobot-train --config_path=train_config.json"
+    if train_config is None:
+        return command
+    run = train_config
+    return f"{command}  # policy.type=cr, dataset.repo_id={run.dataset.repo_id}, steps={run.steps}, batch_size={run.batch_size}"
 
 
 def model_card(config: CRConfig, train_config=None, dataset_meta=None) -> ModelCard:

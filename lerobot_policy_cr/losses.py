@@ -11,6 +11,17 @@ import torch.distributed as dist
 from torch import Tensor
 
 
+def flow_matching_target(actions: Tensor, noise: Tensor, time: Tensor) -> tuple[Tensor, Tensor]:
+    """The noisy actions and target field of flow matching (paper, "Flow-matching action prediction"):
+
+        x_t = (1 - t) a + t eps,    u_t = eps - a
+
+    actions a, noise eps: (B, H, D); time t: (B,) in (0, 1]. Returns x_t, u_t, both (B, H, D).
+    """
+    t = time[:, None, None]
+    return (1 - t) * actions + t * noise, noise - actions
+
+
 def masked_velocity_loss(v: Tensor, u: Tensor, valid: Tensor) -> Tensor:
     """Flow-matching regression, used for both L_fm (student v_theta) and L_verify (teacher v_bar).
 

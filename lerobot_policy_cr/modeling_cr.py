@@ -36,7 +36,7 @@ from torch import Tensor, nn
 from .backbone import CRPaliGemmaWithExpert, gemma_config
 from .configuration_cr import CRConfig
 from .hub import model_card, push_folder, write_hub_folder
-from .losses import global_imq_mmd, masked_velocity_loss, reconstruction_loss
+from .losses import flow_matching_target, global_imq_mmd, masked_velocity_loss, reconstruction_loss
 from .thoughts import ThoughtInterface
 
 STUDENT_FILE = "model.safetensors"
@@ -416,9 +416,8 @@ class CRPolicy(PI05Policy):
         actions = self.prepare_action(batch)
         num_slots = self.active_thought_slots
         noise, time, prior = self._draw_training_noise(actions.shape[0], num_slots, actions.device)
-        t = time[:, None, None]
-        x_t = t * noise + (1 - t) * actions  # x_t = (1 - t) a + t eps
-        u_t = (noise - actions)[..., : self.config.output_features[ACTION].shape[0]]  # u_t = eps - a
+        x_t, u_t = flow_matching_target(actions, noise, time)
+        u_t = u_t[..., : self.config.output_features[ACTION].shape[0]]  # the dataset's action dims
         valid = (
             ~batch["action_is_pad"]
             if "action_is_pad" in batch
@@ -465,7 +464,7 @@ class CRPolicy(PI05Policy):
         per_sample = sum(weights[name] * loss for name, loss in losses.items())
         info = {name: loss.mean().item() for name, loss in losses.items()}
         if self.config.use_thoughts:
-            info["active_slots"] = float(self.active_thought_slots)
+            info["active_slots"] = float(0 if thoughts is None else thoughts.code.shape[1])
         if thoughts is not None and self.config.use_gaussian_latent:
             info |= {"z_mean": thoughts.code.mean().item(), "z_std": thoughts.code.std().item()}
         info["loss"] = per_sample.mean().item()
