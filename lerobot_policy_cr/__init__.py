@@ -1,13 +1,15 @@
 """Continuous Reasoning for Vision-Language-Action as a LeRobot policy plugin (`--policy.type=cr`).
 
-Importing the package registers the `cr` config and CR's processor steps; LeRobot's
-`register_third_party_plugins` does that for lerobot-train and lerobot-eval.
+Importing the package registers the `cr` policy config, CR's processor steps and the
+`cr_metaworld` env config; LeRobot's `register_third_party_plugins` does that for lerobot-train
+and lerobot-eval.
 """
 
 from .configuration_cr import CRConfig
+from .configuration_metaworld import CRMetaworldEnvConfig
 from .processor_cr import make_cr_pre_post_processors
 
-__all__ = ["CRConfig", "CRPolicy", "make_cr_pre_post_processors"]
+__all__ = ["CRConfig", "CRMetaworldEnvConfig", "CRPolicy", "make_cr_pre_post_processors"]
 
 
 def __getattr__(name):

@@ -1,0 +1,161 @@
+"""CR and its four ablations on Meta-World, the same data, steps and seeds; resumable, run by hand.
+
+Every cell is (variant, training seed, perturbation): train the variant with stock lerobot-train
+(the main job's flags, examples/metaworld_main.py), evaluate with stock lerobot-eval
+(`--env.type=cr_metaworld`), and append one JSON line to RESULTS. Cells already in RESULTS are
+skipped and a trained checkpoint is reused, so the grid fills over several sessions: stop it
+any time and run the same command again. Cells run in the order of `cells()`, most informative
+first: full CR and `use_thoughts=false` on `none` and `position`, seed by seed.
+
+    MUJOCO_GL=egl python benchmarks/metaworld_ablations.py              # fill the grid
+    python benchmarks/metaworld_ablations.py --report                    # table + plot -> README
+"""
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "examples"))
+
+from metaworld_main import TASKS, eval_flags, lerobot, train_flags
+
+RESULTS = ROOT / "benchmarks" / "results" / "metaworld_ablations.jsonl"
+REUSABILITY = ROOT / "benchmarks" / "results" / "metaworld_reusability.jsonl"
+VARIANTS = {
+    "full": [],
+    "no_thoughts": ["--policy.use_thoughts=false"],
+    "no_gaussian_latent": ["--policy.use_gaussian_latent=false"],
+    "no_chunk_causal_mask": ["--policy.use_chunk_causal_mask=false"],
+    "no_self_verification": ["--policy.use_self_verification=false"],
+}
+PERTURBATIONS = ("none", "position", "object", "semantic", "task")
+SEEDS = (1, 2, 3)
+HELD_OUT_SEED = 100_000  # the expert recordings use seeds 0 .. 1000·len(TASKS)
+
+
+def cells() -> list[tuple[str, int, str]]:
+    """(variant, seed, perturbation), most informative first."""
+    order = [(v, s, p) for s in SEEDS for v in ("full", "no_thoughts") for p in ("none", "position")]
+    order += [(v, s, p) for s in SEEDS for v in list(VARIANTS)[2:] for p in ("none", "position")]
+    order += [(v, s, p) for s in SEEDS for v in VARIANTS for p in PERTURBATIONS[2:]]
+    return order
+
+
+def rows(results: Path) -> list[dict]:
+    return (
+        [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
+        if results.exists()
+        else []
+    )
+
+
+def append(results: Path, row: dict) -> None:
+    results.parent.mkdir(parents=True, exist_ok=True)
+    with results.open("a") as file:
+        file.write(json.dumps(row) + "\n")
+
+
+def git_commit() -> str:
+    return subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], check=True, capture_output=True, text=True, cwd=ROOT
+    ).stdout.strip()
+
+
+def train_variant(out: Path, variant: str, seed: int, steps: int) -> Path:
+    """The variant's checkpoint: reused when complete, resumed when a run stopped half-way."""
+    train_dir = out / f"{variant}-seed{seed}" / "train"
+    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
+    final = train_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+    if final.exists():
+        return checkpoint
+    if checkpoint.exists():
+        lerobot("lerobot-train", "--resume=true", f"--config_path={checkpoint / 'train_config.json'}")
+    else:
+        shutil.rmtree(train_dir, ignore_errors=True)
+        flags = train_flags(out / "dataset", train_dir, steps, seed, save_freq=steps // 2)
+        lerobot("lerobot-train", *flags, *VARIANTS[variant])
+    return checkpoint
+
+
+def run_cell(out: Path, variant: str, seed: int, perturbation: str, steps: int, episodes: int) -> dict:
+    checkpoint = train_variant(out, variant, seed, steps)
+    eval_dir = out / f"{variant}-seed{seed}" / f"eval-{perturbation}"
+    shutil.rmtree(eval_dir, ignore_errors=True)
+    start = time.time()
+    lerobot("lerobot-eval", *eval_flags(checkpoint, eval_dir, TASKS, perturbation, episodes, episodes))
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    return {
+        "variant": variant,
+        "seed": seed,
+        "perturbation": perturbation,
+        "success": {task: group["pc_success"] for task, group in info["per_group"].items()},
+        "episodes_per_task": episodes,
+        "overall_success": info["overall"]["pc_success"],
+        "train_steps": steps,
+        "train_flags": VARIANTS[variant],
+        "eval_seconds": round(time.time() - start),
+        "commit": git_commit(),
+    }
+
+
+def score_reusability(out: Path, steps: int) -> None:
+    """One REUSABILITY row per trained variant with thoughts: the teacher's L_verify on held-out data."""
+    from lerobot_policy_cr.reusability import reusability_scores
+
+    done = {(r["variant"], r["seed"]) for r in rows(REUSABILITY)}
+    for variant in VARIANTS:
+        for seed in SEEDS:
+            final = (
+                out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+            )
+            if variant == "no_thoughts" or (variant, seed) in done or not final.exists():
+                continue
+            scores = reusability_scores(str(final), str(out / "held_out"), batches=8, batch_size=32)
+            append(REUSABILITY, {"variant": variant, "seed": seed, **scores, "commit": git_commit()})
+            print(f"reusability {variant} seed {seed}: {scores}", flush=True)
+
+
+def fill(out: Path, steps: int, episodes: int, expert_episodes: int) -> None:
+    from record_metaworld import record
+
+    if not (out / "dataset" / "meta" / "info.json").exists():
+        record(out / "dataset", TASKS.split(","), expert_episodes)
+    if not (out / "held_out" / "meta" / "info.json").exists():  # other seeds than the training data
+        record(out / "held_out", TASKS.split(","), 3, seed=HELD_OUT_SEED, repo_id="local/held_out")
+    score_reusability(out, steps)
+    done = {(r["variant"], r["seed"], r["perturbation"]) for r in rows(RESULTS)}
+    for cell in cells():
+        if cell in done:
+            continue
+        row = run_cell(out, *cell, steps, episodes)
+        append(RESULTS, row)
+        print(f"{cell}: {row['overall_success']:.1f}% -> {RESULTS}", flush=True)
+        score_reusability(out, steps)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="outputs/ablations")
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task")
+    parser.add_argument("--expert-episodes", type=int, default=15, help="recorded per task")
+    parser.add_argument("--report", action="store_true", help="render the table and plot from RESULTS")
+    args = parser.parse_args()
+    if args.report:
+        from render_ablations import render
+
+        print(render(RESULTS))
+        return
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    fill(Path(args.out), args.steps, args.episodes, args.expert_episodes)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""Reusability of CR's latent codes (paper, "Reusable reasoning through self-verification").
+
+The EMA teacher's flow-matching error L_verify on held-out data when it acts from
+- `student`: the student's own codes z for each sample (what training optimises),
+- `shuffled`: another sample's codes (z rolled by one along the batch),
+- `zero`: z = 0 (the prior's mean; no information).
+A working interface gives student < shuffled and student < zero. Without self-verification
+(`use_self_verification=false`) a checkpoint has no teacher: the student itself consumes the codes.
+
+    python -m lerobot_policy_cr.reusability --policy-path <checkpoint>/pretrained_model \\
+        --dataset-root <held-out LeRobotDataset> [--batches 8 --batch-size 32]
+"""
+
+import argparse
+import json
+
+import torch
+from torch import Tensor
+
+from .losses import flow_matching_target
+
+CODE_SOURCES = ("student", "shuffled", "zero")
+
+
+@torch.no_grad()
+def reusability_losses(policy, batch: dict[str, Tensor], seed: int = 0) -> dict[str, float]:
+    """Mean L_verify over a preprocessed batch (B >= 2) for each code source; ε and t drawn from `seed`."""
+    if not policy.config.use_thoughts:
+        raise ValueError("policy.use_thoughts=false has no latent codes to reuse")
+    images, img_masks = policy._preprocess_images(batch)
+    tokens, masks = policy._language(batch)
+    actions = policy.prepare_action(batch)
+    if actions.shape[0] < 2:
+        raise ValueError(
+            "reusability needs a batch of at least 2 samples (the shuffled codes are another sample's)"
+        )
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        noise = policy.model.sample_noise(actions.shape, "cpu").to(actions.device)
+        time = policy.model.sample_time(actions.shape[0], "cpu").to(actions.device)
+    x_t, u_t = flow_matching_target(actions, noise, time)
+    u_t = u_t[..., : policy.config.output_features["action"].shape[0]]
+    valid = (
+        ~batch["action_is_pad"]
+        if "action_is_pad" in batch
+        else torch.ones_like(u_t[..., 0], dtype=torch.bool)
+    )
+    _, thoughts = policy.model.think(images, img_masks, tokens, masks, max(policy.active_thought_slots, 1))
+    codes = {
+        "student": thoughts.code,
+        "shuffled": thoughts.code.roll(1, 0),
+        "zero": torch.zeros_like(thoughts.code),
+    }
+    policy._ensure_teacher()
+    return {
+        name: policy._verify_loss(images, img_masks, tokens, masks, z, x_t, time, u_t, valid).mean().item()
+        for name, z in codes.items()
+    }
+
+
+def reusability_scores(
+    policy_path: str, dataset_root: str, batches: int, batch_size: int, device: str = "cpu"
+):
+    """Mean of `reusability_losses` over `batches` shuffled batches of a LeRobotDataset (+ the consumer)."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from .modeling_cr import CRPolicy
+
+    config = PreTrainedConfig.from_pretrained(policy_path)
+    config.device = device
+    policy = CRPolicy.from_pretrained(policy_path, config=config).eval()
+    if config.verification_enabled and policy._teacher_file is None:
+        raise FileNotFoundError(
+            f"{policy_path} has no teacher.safetensors: pass a lerobot-train checkpoint directory "
+            "(checkpoints/<step>/pretrained_model), which holds the EMA teacher"
+        )
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=policy_path)
+    metadata = LeRobotDatasetMetadata("local/held_out", root=dataset_root)
+    dataset = LeRobotDataset(
+        "local/held_out", root=dataset_root, delta_timestamps=resolve_delta_timestamps(config, metadata)
+    )
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=True,
+        generator=torch.Generator().manual_seed(0),
+        drop_last=True,
+    )
+    totals = dict.fromkeys(CODE_SOURCES, 0.0)
+    for index, batch in zip(range(batches), loader, strict=False):
+        for name, value in reusability_losses(policy, preprocessor(batch), seed=index).items():
+            totals[name] += value / batches
+    return totals | {"consumer": "teacher" if config.verification_enabled else "student"}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy-path", required=True)
+    parser.add_argument("--dataset-root", required=True)
+    parser.add_argument("--batches", type=int, default=8)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    print(
+        json.dumps(
+            reusability_scores(
+                args.policy_path, args.dataset_root, args.batches, args.batch_size, args.device
+            )
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

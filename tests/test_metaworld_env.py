@@ -1,0 +1,164 @@
+"""`--env.type=cr_metaworld`: size, episode limit, seeded perturbations, and the expert recorder."""
+
+import sys
+
+import numpy as np
+import pytest
+from conftest import EXAMPLES
+from lerobot.envs.configs import EnvConfig
+from lerobot.envs.factory import make_env_config
+from lerobot.envs.utils import preprocess_observation
+
+from lerobot_policy_cr.configuration_metaworld import CRMetaworldEnvConfig
+from lerobot_policy_cr.metaworld_env import HELD_OUT_VARIANTS, PARAPHRASES, CRMetaworldEnv, draw_outside
+from lerobot_policy_cr.tiny_tokenizer import PACKAGED_TOKENIZER, load_tokenizer
+
+sys.path.insert(0, str(EXAMPLES))
+TASK = "button-press-v3"
+
+
+def start(perturbation: str, seed: int, task: str = TASK, size: int = 32):
+    env = CRMetaworldEnv(task, perturbation=perturbation, observation_height=size, observation_width=size)
+    observation, _ = env.reset(seed=seed)
+    result = observation, env._env._last_rand_vec.copy(), env
+    env.close()
+    return result
+
+
+def test_config_is_a_registered_env_type_with_the_requested_size():
+    assert EnvConfig.get_choice_class("cr_metaworld") is CRMetaworldEnvConfig
+    config = make_env_config("cr_metaworld", observation_height=48, observation_width=40, episode_length=7)
+    assert config.features["pixels/top"].shape == (48, 40, 3)
+    assert config.features_map == {
+        "action": "action",
+        "agent_pos": "observation.state",
+        "pixels/top": "observation.image",
+    }
+    with pytest.raises(ValueError, match="env.perturbation='rotation' is not one of"):
+        CRMetaworldEnvConfig(perturbation="rotation")
+    with pytest.raises(ValueError, match="env.perturbation='task' has no entry for task 'assembly-v3'"):
+        CRMetaworldEnv("assembly-v3", perturbation="task")
+
+
+def test_vector_envs_per_task_with_size_limit_and_lerobot_keys():
+    config = make_env_config(
+        "cr_metaworld", task=f"{TASK},reach-v3", observation_height=48, observation_width=40, episode_length=7
+    )
+    envs = config.create_envs(n_envs=2)
+    assert list(envs) == [TASK, "reach-v3"] and list(envs[TASK]) == [0]
+    vector = envs[TASK][0]
+    assert vector.num_envs == 2 and vector.call("_max_episode_steps") == (7, 7)
+    observation, _ = vector.reset(seed=[0, 1])
+    batch = preprocess_observation(observation)
+    assert batch["observation.image"].shape == (2, 3, 48, 40)
+    assert batch["observation.state"].shape == (2, 4)
+    assert vector.call("task_description") == ("Press a button", "Press a button")
+    for group in envs.values():
+        group[0].close()
+
+
+@pytest.mark.parametrize("perturbation", ["none", "position", "object"])
+def test_a_seed_fixes_the_scene_and_another_seed_changes_it(perturbation):
+    first, vec_a, _ = start(perturbation, seed=3)
+    again, vec_b, _ = start(perturbation, seed=3)
+    other, vec_c, _ = start(perturbation, seed=4)
+    np.testing.assert_array_equal(vec_a, vec_b)
+    np.testing.assert_array_equal(first["pixels"], again["pixels"])
+    assert not np.allclose(vec_a, vec_c)
+    assert not np.array_equal(first["pixels"], other["pixels"])
+
+
+def test_draw_outside_leaves_every_randomised_coordinate_outside_and_within_the_margin():
+    rng = np.random.default_rng(0)
+    low, high = np.array([0.0, 1.0, -2.0]), np.array([1.0, 1.0, 2.0])
+    points = np.stack([draw_outside(rng, low, high, 0.5) for _ in range(200)])
+    for d, (lo, hi) in enumerate([(0.0, 1.0), (-2.0, 2.0)]):
+        column = points[:, [0, 2][d]]
+        assert np.all((column < lo) | (column > hi))
+        assert np.all((column >= lo - 0.5 * (hi - lo)) & (column <= hi + 0.5 * (hi - lo)))
+        assert (column < lo).any() and (column > hi).any()  # both sides are drawn
+    assert np.all(points[:, 1] == 1.0)  # not randomised in training: unchanged
+
+
+def test_position_starts_outside_the_training_range():
+    env = CRMetaworldEnv("reach-v3", perturbation="position", observation_height=16, observation_width=16)
+    env.reset(seed=0)
+    space = env._env._random_reset_space
+    varied = space.high > space.low
+    for seed in range(5):
+        env.reset(seed=seed)
+        start_vector = env._env._last_rand_vec
+        assert np.all((start_vector < space.low) | (start_vector > space.high) | ~varied)
+        # and the scene Meta-World built really starts there (the goal is the last 3 coordinates)
+        np.testing.assert_allclose(env._env._target_pos, start_vector[3:], atol=1e-9)
+    env.close()
+
+
+def test_object_recolours_objects_only():
+    plain, _, env = start("none", seed=0)
+    recoloured, _, perturbed = start("object", seed=0)
+    model, perturbed_model = env._env.model, perturbed._env.model
+    objects = perturbed.object_geoms
+    assert len(objects) > 0 and set(perturbed.object_roots) <= {"box", "buttonbox", "button", "wall"}
+    assert not np.allclose(model.geom_rgba[objects], perturbed_model.geom_rgba[objects])
+    others = np.setdiff1d(np.arange(model.ngeom), objects)
+    np.testing.assert_array_equal(model.geom_rgba[others], perturbed_model.geom_rgba[others])
+    assert np.abs(plain["pixels"].astype(int) - recoloured["pixels"].astype(int)).max() > 50
+
+
+def test_semantic_sends_a_paraphrase_the_tokenizer_reads():
+    env = CRMetaworldEnv(TASK, perturbation="semantic")
+    assert env.task_description == PARAPHRASES[TASK] != "Press a button"
+    tokenizer = load_tokenizer(PACKAGED_TOKENIZER)
+    tokens = tokenizer(env.task_description)["input_ids"]
+    assert tokenizer.decode(tokens, skip_special_tokens=True) == env.task_description
+
+
+def test_task_plays_the_held_out_variant_with_its_own_instruction():
+    env = CRMetaworldEnv("drawer-open-v3", perturbation="task")
+    assert HELD_OUT_VARIANTS["drawer-open-v3"] == "drawer-close-v3"
+    assert env.task == "drawer-close-v3" and env.trained_task == "drawer-open-v3"
+    assert env.task_description == "Push and close a drawer"
+    assert type(env.expert_policy).__name__ == "SawyerDrawerCloseV3Policy"
+
+
+def test_recorder_keeps_successful_expert_episodes(tmp_path):
+    from record_metaworld import record
+
+    dataset, success = record(tmp_path / "ds", [TASK], episodes=1, image_size=32, max_steps=150)
+    assert success == {TASK: 1.0} and dataset.num_episodes == 1
+    frame = dataset[0]
+    assert frame["observation.image"].shape == (3, 32, 32)
+    assert frame["observation.state"].shape == (4,) and frame["action"].shape == (4,)
+    assert frame["task"] == "Press a button"
+    actions = np.stack([dataset[i]["action"].numpy() for i in range(dataset.num_frames)])
+    assert np.abs(actions).max() <= 1.0
+    # the first frame is what the env shows from the recorder's first seed (0)
+    observation, _, _ = start("none", seed=0, size=32)
+    np.testing.assert_allclose(
+        frame["observation.image"].permute(1, 2, 0).numpy() * 255, observation["pixels"], atol=1
+    )
+    with pytest.raises(RuntimeError, match="succeeded only 0/3 times"):
+        record(tmp_path / "fail", [TASK], episodes=1, image_size=16, max_steps=3)
+
+
+@pytest.mark.slow
+def test_stock_lerobot_eval_runs_cr_on_a_perturbed_cr_metaworld(tmp_path):
+    """Record -> lerobot-train (2 steps, the main job's flags) -> lerobot-eval --env.type=cr_metaworld."""
+    import json
+
+    from metaworld_main import eval_flags, train_flags
+    from record_metaworld import record
+    from tiny import run_cli
+
+    record(tmp_path / "ds", [TASK], episodes=1, image_size=64)
+    run_cli(
+        "lerobot-train",
+        *train_flags(tmp_path / "ds", tmp_path / "train", steps=2, seed=0, batch_size=4),
+        cwd=tmp_path,
+    )
+    checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    flags = eval_flags(checkpoint, tmp_path / "eval", TASK, "position", episodes=2, batch=2)
+    run_cli("lerobot-eval", *flags, "--env.episode_length=12", cwd=tmp_path)
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["per_group"][TASK]["n_episodes"] == 2
