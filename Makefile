@@ -1,4 +1,4 @@
-# `make demo`: set up .venv and train a tiny CR with stock lerobot-train on a local dataset.
+# `make demo`: set up .venv, then the main job: Meta-World experts -> lerobot-train (tiny CR) -> lerobot-eval.
 # `make test`: set up .venv and run the test suite (CPU, offline).
 PYTHON ?= $(shell command -v python3.12 2>/dev/null || echo python)
 VENV := .venv
@@ -16,7 +16,7 @@ $(BIN)/.installed: pyproject.toml
 setup: $(BIN)/.installed
 
 demo: setup
-	PATH="$(abspath $(BIN)):$$PATH" bash examples/train_tiny.sh
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python examples/metaworld_main.py --out outputs/metaworld
 
 test: setup
 	$(BIN)/python -m pytest -q

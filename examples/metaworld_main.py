@@ -87,17 +87,12 @@ def train(dataset: Path, train_dir: Path, steps: int, seed: int) -> Path:
     return checkpoint
 
 
-def evaluate(
-    checkpoint: Path, eval_dir: Path, tasks: str, perturbation: str, episodes: int, batch: int, codes=None
-):
+def evaluate(checkpoint: Path, eval_dir: Path, tasks: str, perturbation: str, episodes: int, *extra: str):
     """Success rate per task, from lerobot-eval's eval_info.json (run once, then read back)."""
     info_file = eval_dir / "eval_info.json"
     if not info_file.exists():
-        extra = [f"--policy.latent_codes_file={codes}"] if codes else []
-        if codes:
-            Path(codes).unlink(missing_ok=True)
         lerobot(
-            "lerobot-eval", *eval_flags(checkpoint, eval_dir, tasks, perturbation, episodes, batch), *extra
+            "lerobot-eval", *eval_flags(checkpoint, eval_dir, tasks, perturbation, episodes, episodes), *extra
         )
     info = json.loads(info_file.read_text())
     return {task: group["pc_success"] for task, group in info["per_group"].items()}
@@ -149,15 +144,17 @@ def main():
     table = success_table(results)
     (out / "success.md").write_text(table + "\n")
 
-    # Reasoning plot: 5 rollouts of the first task from the same 5 scenes, instructed with the
-    # training instruction and with its paraphrase (`semantic`), one rollout at a time.
+    # Reasoning plot: 5 rollouts of the first task from the same 5 scenes (same seeds), instructed
+    # with the training instruction and with its paraphrase (`semantic`), over their first 10
+    # horizons (80 steps). LeRobot freezes a finished rollout's observation, so its codes stop moving.
     scene_task = args.tasks.split(",")[0]
     codes = {}
     for perturbation in ("none", "semantic"):
         codes[perturbation] = out / "reasoning" / f"{perturbation}.jsonl"
-        evaluate(
-            checkpoint, out / "reasoning" / perturbation, scene_task, perturbation, 5, 1, codes[perturbation]
-        )
+        if not (out / "reasoning" / perturbation / "eval_info.json").exists():
+            codes[perturbation].unlink(missing_ok=True)
+        flags = [f"--policy.latent_codes_file={codes[perturbation]}", "--env.episode_length=80"]
+        evaluate(checkpoint, out / "reasoning" / perturbation, scene_task, perturbation, 5, *flags)
     plot = plot_latent_trajectories(codes, out / "reasoning" / "z_pca.png", title=scene_task)
 
     print(f"\nCR success (%) on Meta-World, {args.eval_episodes} episodes per task and perturbation:\n")

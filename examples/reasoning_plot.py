@@ -59,9 +59,10 @@ def plot_latent_trajectories(codes_files: dict[str, str | Path], output: str | P
                 zorder=2,
             )
             panel.scatter(xy[:1, 0], xy[:1, 1], marker="x", color="black", s=30, zorder=3)
-        panel.set_title(f"{title} — {name} ({len(runs)} rollouts)")
+        panel.set_title(f"{name} ({len(runs)} rollouts)")
         panel.set_xlabel(f"PC1 ({explained[0]:.0%})")
         panel.set_ylabel(f"PC2 ({explained[1]:.0%})")
+    figure.suptitle(f"latent codes z of CR, PCA over all points: {title}")
     figure.colorbar(points, ax=panels[0].tolist(), label="action horizon (time)")
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)

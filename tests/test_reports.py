@@ -1,0 +1,61 @@
+"""The reports of the Meta-World evidence: success table, ablation table and plot, z PCA plot."""
+
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import EXAMPLES
+
+sys.path.insert(0, str(EXAMPLES))
+sys.path.insert(0, str(EXAMPLES.parent / "benchmarks"))
+
+
+def test_success_table_has_a_row_per_task_and_the_mean():
+    from metaworld_main import success_table
+
+    table = success_table({"none": {"a": 40.0, "b": 30.0}, "position": {"a": 20.0, "b": 0.0}})
+    assert table.splitlines() == [
+        "| task | none | position |",
+        "|---|---|---|",
+        "| a | 40 | 20 |",
+        "| b | 30 | 0 |",
+        "| **mean** | **35** | **10** |",
+    ]
+
+
+def test_latent_trajectories_follow_rollouts_and_pca_finds_the_varying_axis(tmp_path):
+    from reasoning_plot import load_trajectories, pca_2d, plot_latent_trajectories
+
+    codes = tmp_path / "codes.jsonl"
+    lines = [  # 2 envs in a batch, 1 slot of d_z = 3, 3 horizons: z moves along axis 0 only
+        {"episode": 1, "call": t, "codes": [[[t, 0.0, 1.0]], [[-t, 0.0, 1.0]]]} for t in range(3)
+    ]
+    codes.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    trajectories = load_trajectories(codes)
+    assert len(trajectories) == 2 and trajectories[0].shape == (3, 3)
+    np.testing.assert_array_equal(trajectories[1][:, 0], [0, -1, -2])
+    mean, axes, explained = pca_2d(np.concatenate(trajectories))
+    np.testing.assert_allclose(mean, [0, 0, 1])
+    np.testing.assert_allclose(np.abs(axes[0]), [1, 0, 0], atol=1e-12)
+    assert explained[0] == pytest.approx(1.0)
+    assert plot_latent_trajectories({"a": codes, "b": codes}, tmp_path / "z.png").stat().st_size > 0
+
+
+def test_ablation_report_is_mean_and_sample_std_over_seeds(tmp_path):
+    from render_ablations import render
+
+    results = tmp_path / "grid.jsonl"
+    rows = [("full", 1, "none", 40.0), ("full", 2, "none", 20.0), ("no_thoughts", 1, "none", 10.0),
+            ("full", 1, "position", 5.0)]  # fmt: skip
+    results.write_text(
+        "".join(
+            json.dumps({"variant": v, "seed": s, "perturbation": p, "overall_success": x}) + "\n"
+            for v, s, p, x in rows
+        )
+    )
+    table = render(results).splitlines()
+    assert table[2] == "| full | 30.0 ± 14.1 (n=2) | 5.0 ± 0.0 (n=1) |"
+    assert table[3] == "| no_thoughts | 10.0 ± 0.0 (n=1) | – |"
+    assert results.with_suffix(".png").exists() and results.with_suffix(".md").read_text().startswith("| variant")
