@@ -5,7 +5,6 @@ import sys
 
 import numpy as np
 import pytest
-
 from conftest import EXAMPLES
 
 sys.path.insert(0, str(EXAMPLES))
@@ -58,4 +57,6 @@ def test_ablation_report_is_mean_and_sample_std_over_seeds(tmp_path):
     table = render(results).splitlines()
     assert table[2] == "| full | 30.0 ± 14.1 (n=2) | 5.0 ± 0.0 (n=1) |"
     assert table[3] == "| no_thoughts | 10.0 ± 0.0 (n=1) | – |"
-    assert results.with_suffix(".png").exists() and results.with_suffix(".md").read_text().startswith("| variant")
+    assert results.with_suffix(".png").exists() and results.with_suffix(".md").read_text().startswith(
+        "| variant"
+    )
