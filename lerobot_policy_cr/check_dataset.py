@@ -66,6 +66,12 @@ def describe(meta: LeRobotDatasetMetadata, config: CRConfig) -> list[str]:
         lines.append(
             f"! not used by CR (only '{OBS_STATE}' enters the prompt, only '{ACTION}' is predicted): {', '.join(unused)}"
         )
+    other_actions = [k for k in unused if k.startswith(f"{ACTION}.")]
+    if other_actions:
+        lines.append(
+            f"  to train on {other_actions[0]} instead: python -m lerobot_policy_cr.select_action_key "
+            f"{meta.repo_id} --key {other_actions[0]} --output <new dir>, then --dataset.root=<new dir>"
+        )
     action_stats = stats.get(ACTION, {})
     if "min" in action_stats and "max" in action_stats:
         constant = [

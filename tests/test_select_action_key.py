@@ -52,6 +52,11 @@ def test_the_chosen_key_becomes_the_trained_action(hsr, key, tmp_path):
 
 
 def test_check_dataset_reads_the_copy_and_bad_keys_say_what_exists(hsr, tmp_path, capsys):
+    check_dataset([hsr.repo_id, "--root", str(hsr.root)])
+    assert (
+        "python -m lerobot_policy_cr.select_action_key local/hsr_synthetic --key action.absolute"
+        in capsys.readouterr().out
+    )
     selected = select_action_key(hsr, "action.relative", tmp_path / "selected")
     check_dataset([hsr.repo_id, "--root", str(selected.root)])
     assert "action.relative" not in capsys.readouterr().out
