@@ -5,7 +5,7 @@ Every cell is (variant, training seed, perturbation): train the variant with sto
 (`--env.type=cr_metaworld`), and append one JSON line to RESULTS. Cells already in RESULTS are
 skipped and a trained checkpoint is reused, so the grid fills over several sessions: stop it
 any time and run the same command again. Cells run in the order of `cells()`, most informative
-first: full CR and `use_thoughts=false` on `none` and `position`, seed by seed.
+first.
 
     MUJOCO_GL=egl python benchmarks/metaworld_ablations.py              # fill the grid
     python benchmarks/metaworld_ablations.py --report                    # table + plot -> README
@@ -31,8 +31,11 @@ VARIANTS = {
     "full": [],
     "no_thoughts": ["--policy.use_thoughts=false"],
     "no_gaussian_latent": ["--policy.use_gaussian_latent=false"],
-    "no_chunk_causal_mask": ["--policy.use_chunk_causal_mask=false"],
+    # not an ablation: full CR with a 10x smaller MMD weight. At the default 1.0 the MMD gradient on
+    # the VLM exceeded L_fm's at the end of training (0.64 vs 0.43, seed 1): does it cost the gap?
+    "mmd_weight_0.1": ["--policy.wae_mmd_weight=0.1"],
     "no_self_verification": ["--policy.use_self_verification=false"],
+    "no_chunk_causal_mask": ["--policy.use_chunk_causal_mask=false"],
 }
 PERTURBATIONS = ("none", "position", "object", "semantic", "task")
 SEEDS = (1, 2, 3)
@@ -40,11 +43,14 @@ HELD_OUT_SEED = 100_000  # the expert recordings use seeds 0 .. 1000·len(TASKS)
 
 
 def cells() -> list[tuple[str, int, str]]:
-    """(variant, seed, perturbation), most informative first."""
-    order = [(v, s, p) for s in SEEDS for v in ("full", "no_thoughts") for p in ("none", "position")]
-    order += [(v, s, p) for s in SEEDS for v in list(VARIANTS)[2:] for p in ("none", "position")]
-    order += [(v, s, p) for s in SEEDS for v in VARIANTS for p in PERTURBATIONS[2:]]
-    return order
+    """(variant, seed, perturbation), most informative first: seed 1 of every variant on `none` and
+    `position` (full CR trained worse than `use_thoughts=false` there: which component costs?),
+    then seeds 2 and 3 of full CR and `use_thoughts=false`, then the rest."""
+    first = [(v, SEEDS[0], p) for v in VARIANTS for p in ("none", "position")]
+    then = [(v, s, p) for s in SEEDS[1:] for v in ("full", "no_thoughts") for p in ("none", "position")]
+    rest = [(v, s, p) for s in SEEDS[1:] for v in list(VARIANTS)[2:] for p in ("none", "position")]
+    rest += [(v, s, p) for s in SEEDS for v in VARIANTS for p in PERTURBATIONS[2:]]
+    return first + then + rest
 
 
 def rows(results: Path) -> list[dict]:
