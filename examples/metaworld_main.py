@@ -132,12 +132,7 @@ def main():
 
     results = {
         perturbation: evaluate(
-            checkpoint,
-            out / "eval" / perturbation,
-            args.tasks,
-            perturbation,
-            args.eval_episodes,
-            args.eval_episodes,
+            checkpoint, out / "eval" / perturbation, args.tasks, perturbation, args.eval_episodes
         )
         for perturbation in ("none", "position")
     }
