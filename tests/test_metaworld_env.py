@@ -1,5 +1,6 @@
 """`--env.type=cr_metaworld`: size, episode limit, seeded perturbations, and the expert recorder."""
 
+import json
 import sys
 
 import numpy as np
@@ -143,22 +144,21 @@ def test_recorder_keeps_successful_expert_episodes(tmp_path):
 
 
 @pytest.mark.slow
-def test_stock_lerobot_eval_runs_cr_on_a_perturbed_cr_metaworld(tmp_path):
-    """Record -> lerobot-train (2 steps, the main job's flags) -> lerobot-eval --env.type=cr_metaworld."""
-    import json
+def test_the_main_job_runs_end_to_end_on_a_small_setting(tmp_path):
+    """examples/metaworld_main.py: record -> lerobot-train -> lerobot-eval (none, position) -> table
+    -> reasoning rollouts (none, semantic) -> PCA plot, with 1 task, 1 episode and 2 steps."""
+    import subprocess
 
-    from metaworld_main import eval_flags, train_flags
-    from record_metaworld import record
-    from tiny import run_cli
-
-    record(tmp_path / "ds", [TASK], episodes=1, image_size=64)
-    run_cli(
-        "lerobot-train",
-        *train_flags(tmp_path / "ds", tmp_path / "train", steps=2, seed=0, batch_size=4),
-        cwd=tmp_path,
-    )
-    checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
-    flags = eval_flags(checkpoint, tmp_path / "eval", TASK, "position", episodes=2, batch=2)
-    run_cli("lerobot-eval", *flags, "--env.episode_length=12", cwd=tmp_path)
-    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    out = tmp_path / "main"
+    command = [sys.executable, str(EXAMPLES / "metaworld_main.py"), f"--out={out}", f"--tasks={TASK}",
+               "--episodes=1", "--steps=2", "--eval-episodes=2"]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=900, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert f"| {TASK} |" in result.stdout and "| **mean** |" in result.stdout
+    assert (out / "reasoning" / "z_pca.png").stat().st_size > 0
+    for perturbation in ("none", "semantic"):
+        lines = (out / "reasoning" / f"{perturbation}.jsonl").read_text().splitlines()
+        assert len(lines) == 10  # 80 steps, 8 served per horizon, one batch of 5 rollouts
+        assert np.array(json.loads(lines[0])["codes"]).shape == (5, 2, 128)
+    info = json.loads((out / "eval" / "position" / "eval_info.json").read_text())
     assert info["per_group"][TASK]["n_episodes"] == 2
