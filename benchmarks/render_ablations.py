@@ -18,6 +18,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results" / "metaworld_ablations.jsonl"
+REUSABILITY = RESULTS.with_name("metaworld_reusability.jsonl")
 
 
 def load(results: Path) -> dict[tuple[str, str], list[float]]:
@@ -73,5 +74,25 @@ def render(results: Path = RESULTS) -> str:
     return table
 
 
+def render_reusability(results: Path = REUSABILITY) -> str:
+    """Markdown table: the consumer's L_verify from each code source, mean over seeds."""
+    rows = defaultdict(list)
+    for line in results.read_text().splitlines():
+        if line.strip():
+            row = json.loads(line)
+            rows[(row["variant"], row["consumer"])].append(row)
+    lines = ["| variant (consumer) | student z | shuffled z | z = 0 | seeds |", "|---|---|---|---|---|"]
+    for (variant, consumer), runs in rows.items():
+        means = [np.mean([r[source] for r in runs]) for source in ("student", "shuffled", "zero")]
+        lines.append(
+            f"| {variant} ({consumer}) | " + " | ".join(f"{m:.4f}" for m in means) + f" | {len(runs)} |"
+        )
+    table = "\n".join(lines)
+    results.with_suffix(".md").write_text(table + "\n")
+    return table
+
+
 if __name__ == "__main__":
     print(render(Path(sys.argv[1]) if len(sys.argv) > 1 else RESULTS))
+    if len(sys.argv) == 1 and REUSABILITY.exists():
+        print(render_reusability())

@@ -60,3 +60,15 @@ def test_ablation_report_is_mean_and_sample_std_over_seeds(tmp_path):
     assert results.with_suffix(".png").exists() and results.with_suffix(".md").read_text().startswith(
         "| variant"
     )
+
+
+def test_reusability_report_averages_each_code_source_over_seeds(tmp_path):
+    from render_ablations import render_reusability
+
+    results = tmp_path / "reuse.jsonl"
+    rows = [
+        {"variant": "full", "seed": 1, "consumer": "teacher", "student": 0.1, "shuffled": 0.3, "zero": 0.5},
+        {"variant": "full", "seed": 2, "consumer": "teacher", "student": 0.2, "shuffled": 0.4, "zero": 0.6},
+    ]
+    results.write_text("".join(json.dumps(row) + "\n" for row in rows))
+    assert render_reusability(results).splitlines()[2] == "| full (teacher) | 0.1500 | 0.3500 | 0.5500 | 2 |"
