@@ -8,6 +8,7 @@ any time and run the same command again. Cells run in the order of `cells()`, mo
 first.
 
     MUJOCO_GL=egl python benchmarks/metaworld_ablations.py              # fill the grid
+    MUJOCO_GL=egl python benchmarks/metaworld_ablations.py --variants no_thoughts   # only its cells
     python benchmarks/metaworld_ablations.py --report                    # table + plot -> README
 """
 
@@ -127,7 +128,7 @@ def score_reusability(out: Path, steps: int) -> None:
             print(f"reusability {variant} seed {seed}: {scores}", flush=True)
 
 
-def fill(out: Path, steps: int, episodes: int, expert_episodes: int) -> None:
+def fill(out: Path, steps: int, episodes: int, expert_episodes: int, variants: list[str]) -> None:
     from record_metaworld import record
 
     if not (out / "dataset" / "meta" / "info.json").exists():
@@ -137,7 +138,7 @@ def fill(out: Path, steps: int, episodes: int, expert_episodes: int) -> None:
     score_reusability(out, steps)
     done = {(r["variant"], r["seed"], r["perturbation"]) for r in rows(RESULTS)}
     for cell in cells():
-        if cell in done:
+        if cell in done or cell[0] not in variants:
             continue
         row = run_cell(out, *cell, steps, episodes)
         append(RESULTS, row)
@@ -151,8 +152,14 @@ def main():
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task")
     parser.add_argument("--expert-episodes", type=int, default=15, help="recorded per task")
+    parser.add_argument(
+        "--variants", default=",".join(VARIANTS), help=f"comma list, a subset of {','.join(VARIANTS)}"
+    )
     parser.add_argument("--report", action="store_true", help="render the table and plot from RESULTS")
     args = parser.parse_args()
+    variants = args.variants.split(",")
+    if unknown := sorted(set(variants) - set(VARIANTS)):
+        parser.error(f"--variants: unknown {unknown}; choose from {list(VARIANTS)}")
     if args.report:
         from render_ablations import render
 
@@ -160,7 +167,7 @@ def main():
         return
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    fill(Path(args.out), args.steps, args.episodes, args.expert_episodes)
+    fill(Path(args.out), args.steps, args.episodes, args.expert_episodes, variants)
 
 
 if __name__ == "__main__":
