@@ -3,7 +3,8 @@
     python benchmarks/benchmark_cr.py                     # tiny + bench on CPU, with the scaling grid
     python benchmarks/benchmark_cr.py --sizes full        # π0.5 sizes in bf16 on a GPU
 
-Figures (median over --repeats after --warmup): `infer_s`, `predict_action_chunk` at batch 1
+Figures (median over --repeats after --warmup; on CPU the ratios are medians of ratios of
+models timed in the same round): `infer_s`, `predict_action_chunk` at batch 1
 with 3 cameras and 10 Euler steps; `train_s`, forward + backward + AdamW step (+ `update()` for
 CR), batch 4 on CPU / 8 on GPU; `peak_mib`, CUDA max_memory_allocated on GPU, the peak RSS
 of a fresh process doing the same training steps on CPU. Ratios are CR / π0.5.
@@ -151,8 +152,8 @@ def _sync(device):
         torch.cuda.synchronize()
 
 
-def interleaved_medians(closures: dict, warmup: int, repeats: int, device: str) -> dict[str, float]:
-    """Median seconds of each closure, timed in turns (A B C, B C A, ...) so that drift of a
+def interleaved_times(closures: dict, warmup: int, repeats: int, device: str) -> dict[str, list[float]]:
+    """Seconds of each closure per round, timed in turns (A B C, B C A, ...) so that drift of a
     shared 2-core machine hits every model alike."""
     for _ in range(warmup):
         for fn in closures.values():
@@ -166,7 +167,7 @@ def interleaved_medians(closures: dict, warmup: int, repeats: int, device: str) 
             closures[name]()
             _sync(device)
             times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(values) for name, values in times.items()}
+    return times
 
 
 def steps(model: str, runner, config: CRConfig, train_batch: int):
@@ -189,35 +190,61 @@ def steps(model: str, runner, config: CRConfig, train_batch: int):
 
 
 def measure(configs: dict[str, tuple[str, CRConfig]], args) -> dict[str, dict]:
-    """infer_s and train_s of each named (model, config); on a GPU also peak_mib, one model at a time."""
+    """infer_s and train_s (medians) of each named (model, config), the first being π0.5.
+
+    On CPU all models are timed in turns, and `infer_ratio` / `train_ratio` are the medians
+    over rounds of each round's model / π0.5 ratio: a pair timed seconds apart shares the
+    machine's state, which drifts by more than the 5 % to resolve over a whole run. On a GPU
+    (π0.5 sizes: one model in memory at a time) the ratios are of the medians, and peak_mib is
+    measured too.
+    """
     device = next(iter(configs.values()))[1].device
     train_batch = 8 if device == "cuda" else 4
-    if device == "cuda":  # the π0.5 sizes: one model in memory at a time
+    if device == "cuda":
         rows = {}
         for name, (model, config) in configs.items():
             torch.cuda.empty_cache()
             torch.cuda.reset_peak_memory_stats()
             train, infer = steps(model, build(model, config), config, train_batch)
             rows[name] = {
-                "infer_s": interleaved_medians({name: infer}, args.warmup, args.repeats, device)[name],
-                "train_s": interleaved_medians({name: train}, args.warmup, args.train_repeats, device)[name],
+                "infer_s": statistics.median(interleaved_times({name: infer}, args.warmup, args.repeats, device)[name]),
+                "train_s": statistics.median(interleaved_times({name: train}, args.warmup, args.train_repeats, device)[name]),
                 "peak_mib": torch.cuda.max_memory_allocated() / 2**20,
+            }  # fmt: skip
+        base = next(iter(rows.values()))
+        for row in rows.values():
+            row |= {
+                "infer_ratio": row["infer_s"] / base["infer_s"],
+                "train_ratio": row["train_s"] / base["train_s"],
             }
         return rows
     closures = {
         name: steps(model, build(model, config), config, train_batch)
         for name, (model, config) in configs.items()
     }
-    infer = interleaved_medians({n: c[1] for n, c in closures.items()}, args.warmup, args.repeats, device)
-    train = interleaved_medians(
-        {n: c[0] for n, c in closures.items()}, args.warmup, args.train_repeats, device
-    )
-    return {name: {"infer_s": infer[name], "train_s": train[name]} for name in configs}
+    infer = interleaved_times({n: c[1] for n, c in closures.items()}, args.warmup, args.repeats, device)
+    train = interleaved_times({n: c[0] for n, c in closures.items()}, args.warmup, args.train_repeats, device)
+    baseline = next(iter(configs))
+
+    def paired(times: dict[str, list[float]], name: str) -> float:
+        return statistics.median(a / b for a, b in zip(times[name], times[baseline], strict=True))
+
+    return {
+        name: {
+            "infer_s": statistics.median(infer[name]),
+            "train_s": statistics.median(train[name]),
+            "infer_ratio": paired(infer, name),
+            "train_ratio": paired(train, name),
+        }
+        for name in configs
+    }
 
 
 def cpu_peak_rss(model: str, size: str, args, point: dict | None = None) -> float:
     """Peak RSS (MiB) of a fresh process that builds `model` and runs training steps."""
-    probe = json.dumps({"model": model, "size": size, "point": point or {}, "steps": args.warmup + args.train_repeats})
+    probe = json.dumps(
+        {"model": model, "size": size, "point": point or {}, "steps": args.warmup + args.train_repeats}
+    )
     # glibc then maps large blocks and returns them when freed, so RSS follows live memory
     # (repeatable to 0.1 MiB; with its default arenas the peak varies by +-50 MiB run to run).
     env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_ARENA_MAX": "1"}
@@ -255,7 +282,11 @@ def main_table(size: str, args) -> dict:
     allowance = weights_mib(config)
     base = rows["pi05"]
     ratios = {
-        f"{model}/pi05": {k: rows[model][k] / base[k] for k in ("infer_s", "train_s", "peak_mib")}
+        f"{model}/pi05": {
+            "infer_s": rows[model]["infer_ratio"],
+            "train_s": rows[model]["train_ratio"],
+            "peak_mib": rows[model]["peak_mib"] / base["peak_mib"],
+        }
         for model in MODELS[1:]
     }
     return {"rows": rows, "ratios": ratios, "teacher_weights_mib": allowance,
@@ -271,12 +302,16 @@ def scaling(size: str, args) -> list[dict]:
     for point in grid:
         baseline = {k: v for k, v in point.items() if k != "slots"}
         rows = measure(
-            {"cr": ("cr", cr_config(size, **point)), "pi05": ("pi05", cr_config(size, **baseline))}, quick
+            {"pi05": ("pi05", cr_config(size, **baseline)), "cr": ("cr", cr_config(size, **point))}, quick
         )
         if "peak_mib" not in rows["cr"]:  # on CPU: a fresh process per model
             rows["cr"]["peak_mib"] = cpu_peak_rss("cr", size, quick, point)
             rows["pi05"]["peak_mib"] = cpu_peak_rss("pi05", size, quick, baseline)
-        ratios = {f"{k}_ratio": rows["cr"][k] / rows["pi05"][k] for k in ("infer_s", "train_s", "peak_mib")}
+        ratios = {
+            "infer_s_ratio": rows["cr"]["infer_ratio"],
+            "train_s_ratio": rows["cr"]["train_ratio"],
+            "peak_mib_ratio": rows["cr"]["peak_mib"] / rows["pi05"]["peak_mib"],
+        }
         out.append({"point": point, **rows, **ratios})
         print(
             f"  {point}: infer {ratios['infer_s_ratio']:.3f}x  train {ratios['train_s_ratio']:.3f}x  "

@@ -112,20 +112,23 @@ def run_cell(out: Path, variant: str, seed: int, perturbation: str, steps: int, 
 
 
 def score_reusability(out: Path, steps: int) -> None:
-    """One REUSABILITY row per trained variant with thoughts: the teacher's L_verify on held-out data."""
+    """REUSABILITY rows per trained variant with thoughts: on held-out data, the teacher's L_verify
+    and the student's own error from each code source (only the student without a teacher)."""
     from lerobot_policy_cr.reusability import reusability_scores
 
-    done = {(r["variant"], r["seed"]) for r in rows(REUSABILITY)}
+    done = {(r["variant"], r["seed"], r["consumer"]) for r in rows(REUSABILITY)}
     for variant in VARIANTS:
+        consumers = ("student",) if variant == "no_self_verification" else ("teacher", "student")
         for seed in SEEDS:
             final = (
                 out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
             )
-            if variant == "no_thoughts" or (variant, seed) in done or not final.exists():
-                continue
-            scores = reusability_scores(str(final), str(out / "held_out"), batches=8, batch_size=32)
-            append(REUSABILITY, {"variant": variant, "seed": seed, **scores, "commit": git_commit()})
-            print(f"reusability {variant} seed {seed}: {scores}", flush=True)
+            for consumer in consumers:
+                if variant == "no_thoughts" or (variant, seed, consumer) in done or not final.exists():
+                    continue
+                scores = reusability_scores(str(final), str(out / "held_out"), 8, 32, consumer)
+                append(REUSABILITY, {"variant": variant, "seed": seed, **scores, "commit": git_commit()})
+                print(f"reusability {variant} seed {seed}: {scores}", flush=True)
 
 
 def fill(out: Path, steps: int, episodes: int, expert_episodes: int, variants: list[str]) -> None:

@@ -255,6 +255,17 @@ class CRModel(PI05Pytorch):
         in one pass: how the teacher consumes the student's z (tau_hat^ema = p_psi_bar(z))."""
         self._append(context, self.thoughts.decode(codes), read_last=False)
 
+    def act_from_codes(
+        self, images, img_masks, tokens, masks, codes: Tensor, x_t: Tensor, time: Tensor
+    ) -> Tensor:
+        """v(o, x, x_t, t; p_psi(z)) for given codes z (B, N, d_z): this model's own prefix, the
+        codes decoded and committed, then the field (B, H, max_action_dim). Gradients reach
+        only the codes and the decode/expert path: the prefix never attends to thoughts."""
+        with torch.no_grad():
+            context, _ = self.encode_prefix(images, img_masks, tokens, masks)
+        self.commit_codes(context, codes)
+        return self.velocity(context, x_t, time)
+
     def velocity(self, context: Context, x_t: Tensor, time: Tensor) -> Tensor:
         """v(o, x, x_t, t; tau_hat): the action expert over the cached context, (B, H, max_action_dim)."""
         suffix_embs, suffix_pad, suffix_att, adarms_cond = self.embed_suffix(x_t, time)
@@ -450,10 +461,7 @@ class CRPolicy(PI05Policy):
     def _verify_loss(self, images, img_masks, tokens, masks, codes, x_t, time, u_t, valid) -> Tensor:
         """L_verify (B,): the teacher acts from the student's codes z (paper, "Reusable reasoning
         through self-verification"); its gradient reaches the student only through z."""
-        with torch.no_grad():  # the prefix never attends to thoughts: no path to z there
-            context, _ = self.teacher.encode_prefix(images, img_masks, tokens, masks)
-        self.teacher.commit_codes(context, codes)
-        velocity = self.teacher.velocity(context, x_t, time)
+        velocity = self.teacher.act_from_codes(images, img_masks, tokens, masks, codes, x_t, time)
         return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:

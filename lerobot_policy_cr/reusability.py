@@ -1,14 +1,16 @@
 """Reusability of CR's latent codes (paper, "Reusable reasoning through self-verification").
 
-The EMA teacher's flow-matching error L_verify on held-out data when it acts from
+A consumer's flow-matching error on held-out data when it acts from
 - `student`: the student's own codes z for each sample (what training optimises),
 - `shuffled`: another sample's codes (z rolled by one along the batch),
 - `zero`: z = 0 (the prior's mean; no information).
-A working interface gives student < shuffled and student < zero. Without self-verification
-(`use_self_verification=false`) a checkpoint has no teacher: the student itself consumes the codes.
+The consumer is the EMA teacher (its error is L_verify) or the student itself (does the producer
+use its own codes?). A working interface gives student < shuffled and student < zero. Without
+self-verification (`use_self_verification=false`) a checkpoint has no teacher: only the student
+consumes.
 
     python -m lerobot_policy_cr.reusability --policy-path <checkpoint>/pretrained_model \\
-        --dataset-root <held-out LeRobotDataset> [--batches 8 --batch-size 32]
+        --dataset-root <held-out LeRobotDataset> [--consumer teacher|student --batches 8 --batch-size 32]
 """
 
 import argparse
@@ -17,16 +19,27 @@ import json
 import torch
 from torch import Tensor
 
-from .losses import flow_matching_target
+from .losses import flow_matching_target, masked_velocity_loss
 
 CODE_SOURCES = ("student", "shuffled", "zero")
+CONSUMERS = ("teacher", "student")
 
 
 @torch.no_grad()
-def reusability_losses(policy, batch: dict[str, Tensor], seed: int = 0) -> dict[str, float]:
-    """Mean L_verify over a preprocessed batch (B >= 2) for each code source; ε and t drawn from `seed`."""
+def reusability_losses(
+    policy, batch: dict[str, Tensor], seed: int = 0, consumer: str = "teacher"
+) -> dict[str, float]:
+    """The consumer's mean flow-matching error over a preprocessed batch (B >= 2) for each code
+    source; ε and t drawn from `seed`. consumer="teacher" gives L_verify."""
     if not policy.config.use_thoughts:
         raise ValueError("policy.use_thoughts=false has no latent codes to reuse")
+    if consumer not in CONSUMERS:
+        raise ValueError(f"consumer={consumer!r}: choose one of {CONSUMERS}")
+    if consumer == "teacher" and not policy.config.verification_enabled:
+        raise ValueError(
+            "consumer='teacher': this policy trains without self-verification, so it has no EMA "
+            "teacher; use consumer='student'"
+        )
     images, img_masks = policy._preprocess_images(batch)
     tokens, masks = policy._language(batch)
     actions = policy.prepare_action(batch)
@@ -51,17 +64,25 @@ def reusability_losses(policy, batch: dict[str, Tensor], seed: int = 0) -> dict[
         "shuffled": thoughts.code.roll(1, 0),
         "zero": torch.zeros_like(thoughts.code),
     }
-    policy._ensure_teacher()
-    return {
-        name: policy._verify_loss(images, img_masks, tokens, masks, z, x_t, time, u_t, valid).mean().item()
-        for name, z in codes.items()
-    }
+    model = policy._ensure_teacher() if consumer == "teacher" else policy.model
+
+    def error(z: Tensor) -> float:
+        velocity = model.act_from_codes(images, img_masks, tokens, masks, z, x_t, time)
+        return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid).mean().item()
+
+    return {name: error(z) for name, z in codes.items()}
 
 
 def reusability_scores(
-    policy_path: str, dataset_root: str, batches: int, batch_size: int, device: str = "cpu"
+    policy_path: str,
+    dataset_root: str,
+    batches: int,
+    batch_size: int,
+    consumer: str | None = None,
+    device: str = "cpu",
 ):
-    """Mean of `reusability_losses` over `batches` shuffled batches of a LeRobotDataset (+ the consumer)."""
+    """Mean of `reusability_losses` over `batches` shuffled batches of a LeRobotDataset (+ the
+    consumer: by default the teacher, or the student where the policy has no teacher)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -72,7 +93,8 @@ def reusability_scores(
     config = PreTrainedConfig.from_pretrained(policy_path)
     config.device = device
     policy = CRPolicy.from_pretrained(policy_path, config=config).eval()
-    if config.verification_enabled and policy._teacher_file is None:
+    consumer = consumer or ("teacher" if config.verification_enabled else "student")
+    if consumer == "teacher" and config.verification_enabled and policy._teacher_file is None:
         raise FileNotFoundError(
             f"{policy_path} has no teacher.safetensors: pass a lerobot-train checkpoint directory "
             "(checkpoints/<step>/pretrained_model), which holds the EMA teacher"
@@ -91,15 +113,18 @@ def reusability_scores(
     )
     totals = dict.fromkeys(CODE_SOURCES, 0.0)
     for index, batch in zip(range(batches), loader, strict=False):
-        for name, value in reusability_losses(policy, preprocessor(batch), seed=index).items():
+        for name, value in reusability_losses(policy, preprocessor(batch), index, consumer).items():
             totals[name] += value / batches
-    return totals | {"consumer": "teacher" if config.verification_enabled else "student"}
+    return totals | {"consumer": consumer}
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy-path", required=True)
     parser.add_argument("--dataset-root", required=True)
+    parser.add_argument(
+        "--consumer", choices=CONSUMERS, help="default: teacher, or student where there is none"
+    )
     parser.add_argument("--batches", type=int, default=8)
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--device", default="cpu")
@@ -107,7 +132,12 @@ def main():
     print(
         json.dumps(
             reusability_scores(
-                args.policy_path, args.dataset_root, args.batches, args.batch_size, args.device
+                args.policy_path,
+                args.dataset_root,
+                args.batches,
+                args.batch_size,
+                args.consumer,
+                args.device,
             )
         )
     )

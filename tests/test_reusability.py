@@ -1,4 +1,4 @@
-"""The reusability score: the teacher's L_verify from the student's, a shuffled and a zero z."""
+"""The reusability score: a consumer's flow-matching error from the student's, a shuffled and a zero z."""
 
 import math
 
@@ -33,3 +33,32 @@ def test_without_thoughts_or_with_one_sample_it_says_why():
     policy = CRPolicy(tiny_config())
     with pytest.raises(ValueError, match="at least 2 samples"):
         reusability_losses(policy, tiny_batch(policy.config, batch_size=1))
+
+
+def test_the_student_consumes_with_its_own_weights_and_a_teacherless_policy_says_so():
+    policy = CRPolicy(tiny_config()).eval()
+    batch = tiny_batch(policy.config, batch_size=3)
+    policy._ensure_teacher()
+    with torch.no_grad():  # a teacher that differs from the student
+        for parameter in policy.teacher.parameters():
+            parameter.add_(0.05 * torch.randn_like(parameter))
+    by_student = reusability_losses(policy, batch, seed=1, consumer="student")
+    assert by_student != reusability_losses(policy, batch, seed=1, consumer="teacher")
+    # the student's own z is what its training pass commits: its error is L_fm at that ε, t
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(1)
+        actions = policy.prepare_action(batch)
+        noise = policy.model.sample_noise(actions.shape, "cpu")
+        time = policy.model.sample_time(actions.shape[0], "cpu")
+    images, img_masks = policy._preprocess_images(batch)
+    tokens, masks = policy._language(batch)
+    x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * actions
+    with torch.no_grad():
+        velocity, _ = policy.model(images, img_masks, tokens, masks, x_t, time, policy.active_thought_slots)
+    u_t = (noise - actions)[..., : policy.config.output_features["action"].shape[0]]
+    expected = (velocity[..., : u_t.shape[-1]] - u_t).pow(2).mean()
+    assert by_student["student"] == pytest.approx(expected.item(), rel=1e-5)
+
+    teacherless = CRPolicy(tiny_config(use_self_verification=False)).eval()
+    with pytest.raises(ValueError, match="consumer='student'"):
+        reusability_losses(teacherless, batch, consumer="teacher")
