@@ -75,14 +75,17 @@ def render(results: Path = RESULTS) -> str:
 
 
 def render_reusability(results: Path = REUSABILITY) -> str:
-    """Markdown table: the consumer's L_verify from each code source, mean over seeds."""
+    """Markdown table: each consumer's flow-matching error from each code source, mean over
+    seeds; variants in order of appearance, the teacher before the student."""
     rows = defaultdict(list)
     for line in results.read_text().splitlines():
         if line.strip():
             row = json.loads(line)
             rows[(row["variant"], row["consumer"])].append(row)
     lines = ["| variant (consumer) | student z | shuffled z | z = 0 | seeds |", "|---|---|---|---|---|"]
-    for (variant, consumer), runs in rows.items():
+    variants = list(dict.fromkeys(variant for variant, _ in rows))
+    for variant, consumer in sorted(rows, key=lambda key: (variants.index(key[0]), key[1] != "teacher")):
+        runs = rows[(variant, consumer)]
         means = [np.mean([r[source] for r in runs]) for source in ("student", "shuffled", "zero")]
         lines.append(
             f"| {variant} ({consumer}) | " + " | ".join(f"{m:.4f}" for m in means) + f" | {len(runs)} |"

@@ -70,5 +70,13 @@ def test_reusability_report_averages_each_code_source_over_seeds(tmp_path):
         {"variant": "full", "seed": 1, "consumer": "teacher", "student": 0.1, "shuffled": 0.3, "zero": 0.5},
         {"variant": "full", "seed": 2, "consumer": "teacher", "student": 0.2, "shuffled": 0.4, "zero": 0.6},
     ]
+    rows += [
+        {"variant": "raw", "seed": 1, "consumer": "student", "student": 0.7, "shuffled": 0.8, "zero": 0.9},
+        {"variant": "full", "seed": 1, "consumer": "student", "student": 0.0, "shuffled": 0.1, "zero": 0.2},
+    ]
     results.write_text("".join(json.dumps(row) + "\n" for row in rows))
-    assert render_reusability(results).splitlines()[2] == "| full (teacher) | 0.1500 | 0.3500 | 0.5500 | 2 |"
+    assert render_reusability(results).splitlines()[2:] == [
+        "| full (teacher) | 0.1500 | 0.3500 | 0.5500 | 2 |",
+        "| full (student) | 0.0000 | 0.1000 | 0.2000 | 1 |",
+        "| raw (student) | 0.7000 | 0.8000 | 0.9000 | 1 |",
+    ]
