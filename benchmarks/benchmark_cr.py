@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
-from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
+from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, PI05Policy, PI05Pytorch
 
 from lerobot_policy_cr import CRConfig
 from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy
@@ -321,6 +321,68 @@ def scaling(size: str, args) -> list[dict]:
     return out
 
 
+class PassCounter:
+    """Counts the Gemma passes (calls of π0.5's `PaliGemmaWithExpertModel.forward`, student and
+    teacher) and the wall time spent inside them. π0.5 and CR call `.forward` directly, which
+    bypasses module hooks, so each instance's `forward` is wrapped."""
+
+    def __init__(self, root: torch.nn.Module):
+        self.calls, self.seconds = 0, 0.0
+        for module in root.modules():
+            if isinstance(module, PaliGemmaWithExpertModel):
+                module.forward = self._timed(module.forward)
+
+    def _timed(self, forward):
+        def timed(*args, **kwargs):
+            start = time.perf_counter()
+            out = forward(*args, **kwargs)
+            self.calls += 1
+            self.seconds += time.perf_counter() - start
+            return out
+
+        return timed
+
+    def run(self, fn, repeats: int) -> dict[str, float]:
+        """Passes per call, forward seconds inside them and total seconds, medians over repeats."""
+        passes, inside, total = [], [], []
+        for _ in range(repeats):
+            self.calls, self.seconds = 0, 0.0
+            start = time.perf_counter()
+            fn()
+            total.append(time.perf_counter() - start)
+            passes.append(self.calls)
+            inside.append(self.seconds)
+        return {
+            "passes": statistics.median(passes),
+            "in_passes_s": statistics.median(inside),
+            "total_s": statistics.median(total),
+        }
+
+
+def pass_profile(size: str, args) -> dict[str, dict]:
+    """Why the small sizes' ratios count passes: Gemma passes per inference call and per training
+    step (forward passes; backward adds its own), the time inside them and per pass."""
+    config = cr_config(size)
+    profile = {}
+    for model in MODELS:
+        runner = build(model, config)
+        train, infer = steps(model, runner, config, 4)
+        train()  # builds CR's teacher, so its passes are counted too
+        counter = PassCounter(runner.model if model == "pi05" else runner.policy)
+        profile[model] = {
+            "infer": counter.run(infer, args.repeats),
+            "train": counter.run(train, args.train_repeats),
+        }
+    print(f"\n{size}, Gemma passes: {'model':<14}{'infer':>7}{'ms/pass':>9}{'in/total':>10}{'train fwd':>11}")
+    for model, row in profile.items():
+        infer, train = row["infer"], row["train"]
+        print(
+            f"{'':<{len(size) + 16}}{model:<14}{infer['passes']:>7.0f}{1e3 * infer['in_passes_s'] / infer['passes']:>9.2f}"
+            f"{infer['in_passes_s'] / infer['total_s']:>10.2f}{train['passes']:>11.0f}"
+        )
+    return profile
+
+
 def print_table(size: str, table: dict) -> None:
     print(f"\n{size}: {'model':<14}{'infer_s':>10}{'train_s':>10}{'peak_mib':>10}")
     for model, row in table["rows"].items():
@@ -344,6 +406,7 @@ def main():
     parser.add_argument("--repeats", type=int, default=20, help="inference calls timed per model")
     parser.add_argument("--train-repeats", type=int, default=3)
     parser.add_argument("--no-scaling", action="store_true", help="skip the N_tau / H / camera grid")
+    parser.add_argument("--passes", action="store_true", help="also count Gemma passes per call (CPU)")
     parser.add_argument("--output", default=str(Path(__file__).with_name("results.json")))
     parser.add_argument("--rss-probe", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -362,6 +425,8 @@ def main():
         print_table(size, table)
         if size != "tiny" and not args.no_scaling:
             table["scaling"] = scaling(size, args)
+        if args.passes:
+            table["passes"] = pass_profile(size, args)
         report["sizes"][size] = table
     Path(args.output).write_text(json.dumps(report, indent=2))
     print(f"\nwrote {args.output}")
