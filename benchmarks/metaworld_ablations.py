@@ -5,10 +5,11 @@ Every cell is (variant, training seed, perturbation): train the variant with sto
 (`--env.type=cr_metaworld`), and append one JSON line to RESULTS. Cells already in RESULTS are
 skipped and a trained checkpoint is reused, so the grid fills over several sessions: stop it
 any time and run the same command again. Cells run in the order of `cells()`, most informative
-first.
+first. On 2 cores, two processes on different seeds with OMP_NUM_THREADS=1 each train at ~1.4
+steps/s apiece, against ~2 steps/s for one process on both cores.
 
     MUJOCO_GL=egl python benchmarks/metaworld_ablations.py              # fill the grid
-    MUJOCO_GL=egl python benchmarks/metaworld_ablations.py --variants no_thoughts   # only its cells
+    MUJOCO_GL=egl python benchmarks/metaworld_ablations.py --variants full --seeds 2   # a subset
     python benchmarks/metaworld_ablations.py --report                    # table + plot -> README
 """
 
@@ -114,15 +115,15 @@ def run_cell(out: Path, variant: str, seed: int, perturbation: str, steps: int, 
     }
 
 
-def score_reusability(out: Path, steps: int) -> None:
+def score_reusability(out: Path, steps: int, variants: list[str], seeds: list[int]) -> None:
     """REUSABILITY rows per trained variant with thoughts: on held-out data, the teacher's L_verify
     and the student's own error from each code source (only the student without a teacher)."""
     from lerobot_policy_cr.reusability import reusability_scores
 
     done = {(r["variant"], r["seed"], r["consumer"]) for r in rows(REUSABILITY)}
-    for variant in VARIANTS:
+    for variant in variants:
         consumers = ("student",) if variant == "no_self_verification" else ("teacher", "student")
-        for seed in SEEDS:
+        for seed in seeds:
             final = (
                 out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
             )
@@ -134,22 +135,24 @@ def score_reusability(out: Path, steps: int) -> None:
                 print(f"reusability {variant} seed {seed}: {scores}", flush=True)
 
 
-def fill(out: Path, steps: int, episodes: int, expert_episodes: int, variants: list[str]) -> None:
+def fill(
+    out: Path, steps: int, episodes: int, expert_episodes: int, variants: list[str], seeds: list[int]
+) -> None:
     from record_metaworld import record
 
     if not (out / "dataset" / "meta" / "info.json").exists():
         record(out / "dataset", TASKS.split(","), expert_episodes)
     if not (out / "held_out" / "meta" / "info.json").exists():  # other seeds than the training data
         record(out / "held_out", TASKS.split(","), 3, seed=HELD_OUT_SEED, repo_id="local/held_out")
-    score_reusability(out, steps)
+    score_reusability(out, steps, variants, seeds)
     done = {(r["variant"], r["seed"], r["perturbation"]) for r in rows(RESULTS)}
     for cell in cells():
-        if cell in done or cell[0] not in variants:
+        if cell in done or cell[0] not in variants or cell[1] not in seeds:
             continue
         row = run_cell(out, *cell, steps, episodes)
         append(RESULTS, row)
         print(f"{cell}: {row['overall_success']:.1f}% -> {RESULTS}", flush=True)
-        score_reusability(out, steps)
+        score_reusability(out, steps, variants, seeds)
 
 
 def main():
@@ -161,11 +164,17 @@ def main():
     parser.add_argument(
         "--variants", default=",".join(VARIANTS), help=f"comma list, a subset of {','.join(VARIANTS)}"
     )
+    parser.add_argument(
+        "--seeds", default=",".join(map(str, SEEDS)), help="comma list of training seeds, a subset of 1,2,3"
+    )
     parser.add_argument("--report", action="store_true", help="render the table and plot from RESULTS")
     args = parser.parse_args()
     variants = args.variants.split(",")
     if unknown := sorted(set(variants) - set(VARIANTS)):
         parser.error(f"--variants: unknown {unknown}; choose from {list(VARIANTS)}")
+    seeds = [int(seed) for seed in args.seeds.split(",")]
+    if unknown := sorted(set(seeds) - set(SEEDS)):
+        parser.error(f"--seeds: unknown {unknown}; choose from {list(SEEDS)}")
     if args.report:
         from render_ablations import render
 
@@ -173,7 +182,7 @@ def main():
         return
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    fill(Path(args.out), args.steps, args.episodes, args.expert_episodes, variants)
+    fill(Path(args.out), args.steps, args.episodes, args.expert_episodes, variants, seeds)
 
 
 if __name__ == "__main__":
