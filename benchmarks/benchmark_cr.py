@@ -322,12 +322,12 @@ def scaling(size: str, args) -> list[dict]:
 
 
 class PassCounter:
-    """Counts the Gemma passes (calls of π0.5's `PaliGemmaWithExpertModel.forward`, student and
-    teacher) and the wall time spent inside them. π0.5 and CR call `.forward` directly, which
-    bypasses module hooks, so each instance's `forward` is wrapped."""
+    """Times each Gemma pass (call of π0.5's `PaliGemmaWithExpertModel.forward`, student and
+    teacher). π0.5 and CR call `.forward` directly, which bypasses module hooks, so each
+    instance's `forward` is wrapped."""
 
     def __init__(self, root: torch.nn.Module):
-        self.calls, self.seconds = 0, 0.0
+        self.durations: list[float] = []
         for module in root.modules():
             if isinstance(module, PaliGemmaWithExpertModel):
                 module.forward = self._timed(module.forward)
@@ -336,50 +336,55 @@ class PassCounter:
         def timed(*args, **kwargs):
             start = time.perf_counter()
             out = forward(*args, **kwargs)
-            self.calls += 1
-            self.seconds += time.perf_counter() - start
+            self.durations.append(time.perf_counter() - start)
             return out
 
         return timed
 
-    def run(self, fn, repeats: int) -> dict[str, float]:
-        """Passes per call, forward seconds inside them and total seconds, medians over repeats."""
-        passes, inside, total = [], [], []
+    def run(self, fn, repeats: int) -> dict:
+        """Medians over repeats: seconds of each pass in call order (`pass_s`) and of the whole call."""
+        runs, total = [], []
         for _ in range(repeats):
-            self.calls, self.seconds = 0, 0.0
+            self.durations = []
             start = time.perf_counter()
             fn()
             total.append(time.perf_counter() - start)
-            passes.append(self.calls)
-            inside.append(self.seconds)
+            runs.append(self.durations)
         return {
-            "passes": statistics.median(passes),
-            "in_passes_s": statistics.median(inside),
+            "pass_s": [statistics.median(t) for t in zip(*runs, strict=True)],
             "total_s": statistics.median(total),
         }
 
 
 def pass_profile(size: str, args) -> dict[str, dict]:
-    """Why the small sizes' ratios count passes: Gemma passes per inference call and per training
-    step (forward passes; backward adds its own), the time inside them and per pass."""
+    """Where inference time goes, pass by pass: the prefix pass (CR's reads query 1 with it), CR's
+    thought passes, the action expert's Euler passes and the rest (vision tower, embeddings);
+    and the forward Gemma passes of a training step (backward adds its own)."""
     config = cr_config(size)
+    euler = config.num_inference_steps
     profile = {}
     for model in MODELS:
         runner = build(model, config)
         train, infer = steps(model, runner, config, 4)
-        train()  # builds CR's teacher, so its passes are counted too
+        train(), infer()  # warm-up; builds CR's teacher, so its passes are counted too
         counter = PassCounter(runner.model if model == "pi05" else runner.policy)
         profile[model] = {
             "infer": counter.run(infer, args.repeats),
             "train": counter.run(train, args.train_repeats),
         }
-    print(f"\n{size}, Gemma passes: {'model':<14}{'infer':>7}{'ms/pass':>9}{'in/total':>10}{'train fwd':>11}")
+    header = ["passes", "prefix", "thoughts", f"{euler} Euler", "other", "total", "train passes"]
+    print(f"\n{size}, inference ms: {'model':<14}" + "".join(f"{h:>13}" for h in header))
     for model, row in profile.items():
-        infer, train = row["infer"], row["train"]
+        passes, total = row["infer"]["pass_s"], row["infer"]["total_s"]
+        prefix, thoughts, expert = passes[0], sum(passes[1:-euler]), sum(passes[-euler:])
+        cells = [len(passes), *(1e3 * x for x in (prefix, thoughts, expert, total - sum(passes), total))]
+        cells.append(len(row["train"]["pass_s"]))
         print(
-            f"{'':<{len(size) + 16}}{model:<14}{infer['passes']:>7.0f}{1e3 * infer['in_passes_s'] / infer['passes']:>9.2f}"
-            f"{infer['in_passes_s'] / infer['total_s']:>10.2f}{train['passes']:>11.0f}"
+            f"{'':<{len(size) + 16}}{model:<14}"
+            + "".join(f"{c:>13.0f}" if isinstance(c, int) else f"{c:>13.2f}" for c in cells)
         )
+    share = sum(profile["cr"]["infer"]["pass_s"][1:-euler]) / profile["pi05"]["infer"]["total_s"]
+    print(f"{'':<{len(size) + 16}}CR's thought passes = {100 * share:.1f} % of π0.5's inference call")
     return profile
 
 
