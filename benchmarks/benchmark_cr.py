@@ -211,6 +211,7 @@ def measure(configs: dict[str, tuple[str, CRConfig]], args) -> dict[str, dict]:
                 "train_s": statistics.median(interleaved_times({name: train}, args.warmup, args.train_repeats, device)[name]),
                 "peak_mib": torch.cuda.max_memory_allocated() / 2**20,
             }  # fmt: skip
+            del train, infer  # the closures hold the model: free it before the next is built
         base = next(iter(rows.values()))
         for row in rows.values():
             row |= {
@@ -326,16 +327,19 @@ class PassCounter:
     teacher). π0.5 and CR call `.forward` directly, which bypasses module hooks, so each
     instance's `forward` is wrapped."""
 
-    def __init__(self, root: torch.nn.Module):
+    def __init__(self, root: torch.nn.Module, device: str):
         self.durations: list[float] = []
+        self.device = device
         for module in root.modules():
             if isinstance(module, PaliGemmaWithExpertModel):
                 module.forward = self._timed(module.forward)
 
     def _timed(self, forward):
         def timed(*args, **kwargs):
+            _sync(self.device)
             start = time.perf_counter()
             out = forward(*args, **kwargs)
+            _sync(self.device)
             self.durations.append(time.perf_counter() - start)
             return out
 
@@ -346,8 +350,10 @@ class PassCounter:
         runs, total = [], []
         for _ in range(repeats):
             self.durations = []
+            _sync(self.device)
             start = time.perf_counter()
             fn()
+            _sync(self.device)
             total.append(time.perf_counter() - start)
             runs.append(self.durations)
         return {
@@ -367,11 +373,14 @@ def pass_profile(size: str, args) -> dict[str, dict]:
         runner = build(model, config)
         train, infer = steps(model, runner, config, 4)
         train(), infer()  # warm-up; builds CR's teacher, so its passes are counted too
-        counter = PassCounter(runner.model if model == "pi05" else runner.policy)
+        counter = PassCounter(runner.model if model == "pi05" else runner.policy, config.device)
         profile[model] = {
             "infer": counter.run(infer, args.repeats),
             "train": counter.run(train, args.train_repeats),
         }
+        del runner, train, infer, counter  # at the π0.5 sizes one model fits at a time
+        if config.device == "cuda":
+            torch.cuda.empty_cache()
     header = ["passes", "prefix", "thoughts", f"{euler} Euler", "other", "total", "train passes"]
     print(f"\n{size}, inference ms: {'model':<14}" + "".join(f"{h:>13}" for h in header))
     for model, row in profile.items():
