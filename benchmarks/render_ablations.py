@@ -68,7 +68,7 @@ def render(results: Path = RESULTS) -> str:
     axis.set_xticks(np.arange(len(perturbations)), perturbations)
     axis.set_ylabel("success (%), mean ± std over seeds")
     axis.set_title("Meta-World (3 tasks): CR and its ablations")
-    axis.legend(fontsize=8)
+    axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
     figure.savefig(results.with_suffix(".png"), dpi=120, bbox_inches="tight")
     plt.close(figure)
     return table
