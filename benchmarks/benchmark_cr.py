@@ -2,6 +2,7 @@
 
     python benchmarks/benchmark_cr.py                     # tiny + bench on CPU, with the scaling grid
     python benchmarks/benchmark_cr.py --sizes full        # π0.5 sizes in bf16 on a GPU
+    python benchmarks/benchmark_cr.py --passes            # + time per Gemma pass (prefix, thoughts, Euler)
 
 Figures (median over --repeats after --warmup; on CPU the ratios are medians of ratios of
 models timed in the same round): `infer_s`, `predict_action_chunk` at batch 1
@@ -170,6 +171,10 @@ def interleaved_times(closures: dict, warmup: int, repeats: int, device: str) ->
     return times
 
 
+def train_batch_size(device: str) -> int:
+    return 8 if device == "cuda" else 4
+
+
 def steps(model: str, runner, config: CRConfig, train_batch: int):
     """The two timed closures of one model: a training step and one inference call."""
     train = make_batch(config, train_batch)
@@ -199,7 +204,7 @@ def measure(configs: dict[str, tuple[str, CRConfig]], args) -> dict[str, dict]:
     measured too.
     """
     device = next(iter(configs.values()))[1].device
-    train_batch = 8 if device == "cuda" else 4
+    train_batch = train_batch_size(device)
     if device == "cuda":
         rows = {}
         for name, (model, config) in configs.items():
@@ -258,7 +263,7 @@ def cpu_peak_rss(model: str, size: str, args, point: dict | None = None) -> floa
 def rss_probe(spec: dict) -> None:
     config = cr_config(spec["size"], **spec["point"])
     runner = build(spec["model"], config)
-    train, _ = steps(spec["model"], runner, config, 4)
+    train, _ = steps(spec["model"], runner, config, train_batch_size(config.device))
     for _ in range(spec["steps"]):
         train()
     # VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the forking parent.
@@ -371,7 +376,7 @@ def pass_profile(size: str, args) -> dict[str, dict]:
     profile = {}
     for model in MODELS:
         runner = build(model, config)
-        train, infer = steps(model, runner, config, 4)
+        train, infer = steps(model, runner, config, train_batch_size(config.device))
         train(), infer()  # warm-up; builds CR's teacher, so its passes are counted too
         counter = PassCounter(runner.model if model == "pi05" else runner.policy, config.device)
         profile[model] = {
@@ -420,7 +425,7 @@ def main():
     parser.add_argument("--repeats", type=int, default=20, help="inference calls timed per model")
     parser.add_argument("--train-repeats", type=int, default=3)
     parser.add_argument("--no-scaling", action="store_true", help="skip the N_tau / H / camera grid")
-    parser.add_argument("--passes", action="store_true", help="also count Gemma passes per call (CPU)")
+    parser.add_argument("--passes", action="store_true", help="also time each Gemma pass per call")
     parser.add_argument("--output", default=str(Path(__file__).with_name("results.json")))
     parser.add_argument("--rss-probe", help=argparse.SUPPRESS)
     args = parser.parse_args()

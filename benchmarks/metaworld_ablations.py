@@ -116,19 +116,22 @@ def run_cell(out: Path, variant: str, seed: int, perturbation: str, steps: int, 
 
 
 def score_reusability(out: Path, steps: int, variants: list[str], seeds: list[int]) -> None:
-    """REUSABILITY rows per trained variant with thoughts: on held-out data, the teacher's L_verify
-    and the student's own error from each code source (only the student without a teacher)."""
-    from lerobot_policy_cr.reusability import reusability_scores
+    """REUSABILITY rows for every trained checkpoint with thoughts: on held-out data, the teacher's
+    L_verify and the student's own error from each code source (`consumers_of` its config)."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_policy_cr.reusability import consumers_of, reusability_scores
 
     done = {(r["variant"], r["seed"], r["consumer"]) for r in rows(REUSABILITY)}
     for variant in variants:
-        consumers = ("student",) if variant == "no_self_verification" else ("teacher", "student")
         for seed in seeds:
             final = (
                 out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
             )
-            for consumer in consumers:
-                if variant == "no_thoughts" or (variant, seed, consumer) in done or not final.exists():
+            if not final.exists():
+                continue
+            for consumer in consumers_of(PreTrainedConfig.from_pretrained(final)):
+                if (variant, seed, consumer) in done:
                     continue
                 scores = reusability_scores(str(final), str(out / "held_out"), 8, 32, consumer)
                 append(REUSABILITY, {"variant": variant, "seed": seed, **scores, "commit": git_commit()})

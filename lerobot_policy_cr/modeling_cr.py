@@ -459,8 +459,9 @@ class CRPolicy(PI05Policy):
         return losses, thoughts
 
     def _verify_loss(self, images, img_masks, tokens, masks, codes, x_t, time, u_t, valid) -> Tensor:
-        """L_verify (B,): the teacher acts from the student's codes z (paper, "Reusable reasoning
-        through self-verification"); its gradient reaches the student only through z."""
+        """L_verify (B,) = ||v_theta_bar(o, x, x_t, t; p_psi_bar(z)) - u_t||^2 over valid steps
+        (`masked_velocity_loss`): the teacher acts from the student's codes z (paper, "Reusable
+        reasoning through self-verification"); its gradient reaches the student only through z."""
         velocity = self.teacher.act_from_codes(images, img_masks, tokens, masks, codes, x_t, time)
         return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)
 

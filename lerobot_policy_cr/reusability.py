@@ -25,21 +25,37 @@ CODE_SOURCES = ("student", "shuffled", "zero")
 CONSUMERS = ("teacher", "student")
 
 
-@torch.no_grad()
-def reusability_losses(
-    policy, batch: dict[str, Tensor], seed: int = 0, consumer: str = "teacher"
-) -> dict[str, float]:
-    """The consumer's mean flow-matching error over a preprocessed batch (B >= 2) for each code
-    source; ε and t drawn from `seed`. consumer="teacher" gives L_verify."""
-    if not policy.config.use_thoughts:
+def consumers_of(config) -> tuple[str, ...]:
+    """Who can consume a policy's codes: the teacher and the student, the student alone without
+    self-verification, nobody without thoughts."""
+    if not config.use_thoughts:
+        return ()
+    return CONSUMERS if config.verification_enabled else ("student",)
+
+
+def resolve_consumer(config, consumer: str | None) -> str:
+    """`consumer`, or by default the first of `consumers_of(config)`; a clear error where it can't consume."""
+    available = consumers_of(config)
+    if not available:
         raise ValueError("policy.use_thoughts=false has no latent codes to reuse")
+    consumer = consumer or available[0]
     if consumer not in CONSUMERS:
         raise ValueError(f"consumer={consumer!r}: choose one of {CONSUMERS}")
-    if consumer == "teacher" and not policy.config.verification_enabled:
+    if consumer not in available:
         raise ValueError(
-            "consumer='teacher': this policy trains without self-verification, so it has no EMA "
+            f"consumer={consumer!r}: this policy trains without self-verification, so it has no EMA "
             "teacher; use consumer='student'"
         )
+    return consumer
+
+
+@torch.no_grad()
+def reusability_losses(
+    policy, batch: dict[str, Tensor], seed: int = 0, consumer: str | None = None
+) -> dict[str, float]:
+    """The consumer's mean flow-matching error over a preprocessed batch (B >= 2) for each code
+    source; ε and t drawn from `seed`. The teacher (the default where there is one) gives L_verify."""
+    consumer = resolve_consumer(policy.config, consumer)
     images, img_masks = policy._preprocess_images(batch)
     tokens, masks = policy._language(batch)
     actions = policy.prepare_action(batch)
@@ -93,8 +109,8 @@ def reusability_scores(
     config = PreTrainedConfig.from_pretrained(policy_path)
     config.device = device
     policy = CRPolicy.from_pretrained(policy_path, config=config).eval()
-    consumer = consumer or ("teacher" if config.verification_enabled else "student")
-    if consumer == "teacher" and config.verification_enabled and policy._teacher_file is None:
+    consumer = resolve_consumer(config, consumer)
+    if consumer == "teacher" and policy._teacher_file is None:
         raise FileNotFoundError(
             f"{policy_path} has no teacher.safetensors: pass a lerobot-train checkpoint directory "
             "(checkpoints/<step>/pretrained_model), which holds the EMA teacher"
