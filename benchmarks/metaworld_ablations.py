@@ -39,6 +39,8 @@ VARIANTS = {
     # not an ablation: full CR with d_z = 8. The default d_z = 128 is the paper's for width 2048
     # (1/16); the tiny VLM is 64 wide, so z has twice the thought's dimensions: does it cost?
     "latent_dim_8": ["--policy.latent_dim=8"],
+    # issue 13: L_wae on sg(tau), so the WAE terms train only q_phi and p_psi (not the VLM)
+    "wae_detached": ["--policy.wae_trains_thoughts=false"],
     "no_self_verification": ["--policy.use_self_verification=false"],
     "no_chunk_causal_mask": ["--policy.use_chunk_causal_mask=false"],
 }

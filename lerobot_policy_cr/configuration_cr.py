@@ -43,6 +43,11 @@ class CRConfig(PI05Config):
     wae_mmd_weight: float = 1.0
     # IMQ kernel k(x, y) = C / (C + ||x - y||^2) summed over C = s * 2 * d_z for each s (WAE paper).
     imq_scales: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+    # Whether L_wae's gradient reaches the raw thoughts tau (and so the slot queries and the VLM).
+    # True is the paper's literal objective. False evaluates L_wae on sg(tau): the WAE terms then
+    # train only q_phi and p_psi, as in a WAE, where the reconstructed thing is data; tau still
+    # learns from L_fm and L_verify through tau_hat = p_psi(q_phi(tau)) and z (issue 13).
+    wae_trains_thoughts: bool = True
     verify_weight: float = 0.1
     ema_decay: float = 0.994
     # Active slots grow over [start, end): see `active_thought_slots`.

@@ -439,15 +439,12 @@ class CRPolicy(PI05Policy):
         losses = {"fm": masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)}
         zero = torch.zeros_like(losses["fm"])
         if self.config.wae_enabled:
-            losses["wae_rec"] = (
-                zero if thoughts is None else reconstruction_loss(thoughts.tau, thoughts.tau_hat)
-            )
+            tau, code, tau_hat = (None,) * 3 if thoughts is None else self._wae_inputs(thoughts)
+            losses["wae_rec"] = zero if thoughts is None else reconstruction_loss(tau, tau_hat)
             losses["mmd"] = (
                 zero
                 if thoughts is None
-                else global_imq_mmd(thoughts.code.flatten(0, 1), prior, self.config.imq_scales).expand_as(
-                    zero
-                )
+                else global_imq_mmd(code.flatten(0, 1), prior, self.config.imq_scales).expand_as(zero)
             )
         if self.config.verification_enabled:
             self._ensure_teacher()
@@ -457,6 +454,15 @@ class CRPolicy(PI05Policy):
                 else self._verify_loss(images, img_masks, tokens, masks, thoughts.code, x_t, time, u_t, valid)
             )
         return losses, thoughts
+
+    def _wae_inputs(self, thoughts: Thoughts) -> tuple[Tensor, Tensor, Tensor]:
+        """(tau, z, tau_hat) for L_wae: the committed thoughts, or with `wae_trains_thoughts=false`
+        the same values recomputed from sg(tau), so that L_wae trains only q_phi and p_psi."""
+        if self.config.wae_trains_thoughts:
+            return thoughts.tau, thoughts.code, thoughts.tau_hat
+        tau = thoughts.tau.detach()
+        code = self.model.thoughts.encode(tau)
+        return tau, code, self.model.thoughts.decode(code)
 
     def _verify_loss(self, images, img_masks, tokens, masks, codes, x_t, time, u_t, valid) -> Tensor:
         """L_verify (B,) = ||v_theta_bar(o, x, x_t, t; p_psi_bar(z)) - u_t||^2 over valid steps
