@@ -81,13 +81,18 @@ class Pi05Baseline:
         self.config = config  # with `parameters`, what PI05Policy._preprocess_images reads
         if config.paligemma_variant == "gemma_2b":
             pi05 = PI05Config(
-                chunk_size=config.chunk_size, n_action_steps=config.chunk_size, dtype=config.dtype
+                chunk_size=config.chunk_size,
+                n_action_steps=config.chunk_size,
+                dtype=config.dtype,
+                freeze_vision_encoder=config.freeze_vision_encoder,
+                train_expert_only=config.train_expert_only,
             )
             self.model = PI05Pytorch(pi05)
         else:
-            self.model = CRModel(
-                CRConfig(**{**vars(config), "use_thoughts": False, "use_chunk_causal_mask": False})
-            )
+            π0 = {"use_thoughts": False, "use_chunk_causal_mask": False, "device": "cpu"}  # moved below
+            self.model = CRModel(CRConfig(**{**vars(config), **π0}))
+        if config.gradient_checkpointing:  # what PI05Policy does: π0.5's own switch, not CR's
+            PI05Pytorch.gradient_checkpointing_enable(self.model)
         self.model.to(config.device)
         self.optimizer = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=1e-5)
 
@@ -279,12 +284,17 @@ def weights_mib(config: CRConfig) -> float:
     return sum(p.numel() * p.element_size() for p in unique.values()) / 2**20
 
 
+def switches(args) -> dict:
+    """Config fields set on every model by the command line."""
+    return {"gradient_checkpointing": True} if args.gradient_checkpointing else {}
+
+
 def main_table(size: str, args) -> dict:
-    config = cr_config(size)
+    config = cr_config(size, **switches(args))
     rows = measure({model: (model, config) for model in MODELS}, args)
     if config.device == "cpu":
         for model in MODELS:
-            rows[model]["peak_mib"] = cpu_peak_rss(model, size, args)
+            rows[model]["peak_mib"] = cpu_peak_rss(model, size, args, switches(args))
     allowance = weights_mib(config)
     base = rows["pi05"]
     ratios = {
@@ -304,6 +314,7 @@ def scaling(size: str, args) -> list[dict]:
     quick = argparse.Namespace(warmup=1, repeats=args.repeats, train_repeats=args.train_repeats)
     grid = [dict(slots=n) for n in (0, 1, 2, 4)]
     grid += [dict(horizon=h) for h in (32, 50)] + [dict(cameras=c) for c in (1, 2)]
+    grid = [point | switches(args) for point in grid]
     out = []
     for point in grid:
         baseline = {k: v for k, v in point.items() if k != "slots"}
@@ -328,9 +339,9 @@ def scaling(size: str, args) -> list[dict]:
 
 
 class PassCounter:
-    """Times each Gemma pass (call of π0.5's `PaliGemmaWithExpertModel.forward`, student and
-    teacher). π0.5 and CR call `.forward` directly, which bypasses module hooks, so each
-    instance's `forward` is wrapped."""
+    """Times each Gemma pass, student and teacher: π0.5's calls of
+    `PaliGemmaWithExpertModel.forward`, CR's of `CRModel.gemma_pass`. Both are called directly,
+    which bypasses module hooks, so each instance's method is wrapped."""
 
     def __init__(self, root: torch.nn.Module, device: str):
         self.durations: list[float] = []
@@ -338,6 +349,8 @@ class PassCounter:
         for module in root.modules():
             if isinstance(module, PaliGemmaWithExpertModel):
                 module.forward = self._timed(module.forward)
+            if isinstance(module, CRModel):
+                module.gemma_pass = self._timed(module.gemma_pass)
 
     def _timed(self, forward):
         def timed(*args, **kwargs):
@@ -371,7 +384,7 @@ def pass_profile(size: str, args) -> dict[str, dict]:
     """Where inference time goes, pass by pass: the prefix pass (CR's reads query 1 with it), CR's
     thought passes, the action expert's Euler passes and the rest (vision tower, embeddings);
     and the forward Gemma passes of a training step (backward adds its own)."""
-    config = cr_config(size)
+    config = cr_config(size, **switches(args))
     euler = config.num_inference_steps
     profile = {}
     for model in MODELS:
@@ -426,6 +439,9 @@ def main():
     parser.add_argument("--train-repeats", type=int, default=3)
     parser.add_argument("--no-scaling", action="store_true", help="skip the N_tau / H / camera grid")
     parser.add_argument("--passes", action="store_true", help="also time each Gemma pass per call")
+    parser.add_argument(
+        "--gradient-checkpointing", action="store_true", help="gradient_checkpointing=true on both models"
+    )
     parser.add_argument("--output", default=str(Path(__file__).with_name("results.json")))
     parser.add_argument("--rss-probe", help=argparse.SUPPRESS)
     args = parser.parse_args()

@@ -33,16 +33,11 @@ VARIANTS = {
     "full": [],
     "no_thoughts": ["--policy.use_thoughts=false"],
     "no_gaussian_latent": ["--policy.use_gaussian_latent=false"],
-    # not an ablation: full CR with a 10x smaller MMD weight. At the default 1.0 the MMD gradient on
-    # the VLM exceeded L_fm's at the end of training (0.64 vs 0.43, seed 1): does it cost the gap?
-    "mmd_weight_0.1": ["--policy.wae_mmd_weight=0.1"],
-    # not an ablation: full CR with d_z = 8. The default d_z = 128 is the paper's for width 2048
-    # (1/16); the tiny VLM is 64 wide, so z has twice the thought's dimensions: does it cost?
-    "latent_dim_8": ["--policy.latent_dim=8"],
-    # issue 13: L_wae on sg(tau), so the WAE terms train only q_phi and p_psi (not the VLM)
-    "wae_detached": ["--policy.wae_trains_thoughts=false"],
     "no_self_verification": ["--policy.use_self_verification=false"],
     "no_chunk_causal_mask": ["--policy.use_chunk_causal_mask=false"],
+    # not an ablation: L_wae's gradient reaching the thoughts (the paper's objective read literally,
+    # the default before issue 13). Rows labelled "... (wae into tau)" were trained that way.
+    "wae_into_tau": ["--policy.wae_trains_thoughts=true"],
 }
 PERTURBATIONS = ("none", "position", "object", "semantic", "task")
 SEEDS = (1, 2, 3)

@@ -43,11 +43,16 @@ class CRConfig(PI05Config):
     wae_mmd_weight: float = 1.0
     # IMQ kernel k(x, y) = C / (C + ||x - y||^2) summed over C = s * 2 * d_z for each s (WAE paper).
     imq_scales: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
-    # Whether L_wae's gradient reaches the raw thoughts tau (and so the slot queries and the VLM).
-    # True is the paper's literal objective. False evaluates L_wae on sg(tau): the WAE terms then
-    # train only q_phi and p_psi, as in a WAE, where the reconstructed thing is data; tau still
-    # learns from L_fm and L_verify through tau_hat = p_psi(q_phi(tau)) and z (issue 13).
-    wae_trains_thoughts: bool = True
+    # Whether L_wae's gradient reaches the raw thoughts tau (the slot queries and the VLM).
+    # False (default): L_wae is evaluated on sg(tau) (stop-gradient),
+    #   L_wae = lambda_rec ||sg(tau) - p_psi(q_phi(sg(tau)))||^2 + lambda_mmd MMD(q_phi(sg(tau)), N(0, I)),
+    # the same value, but it trains only q_phi and p_psi, as a WAE trains on its data; tau learns
+    # from L_fm and L_verify through the committed tau_hat = p_psi(q_phi(tau)) and the codes z.
+    # True: L_wae also shapes tau, so the VLM can make its thoughts easy to code instead of useful.
+    # Meta-World grid (benchmarks/metaworld_ablations.py, 3 seeds, 20 episodes per task):
+    # in distribution 67.2 ± 7.5 % (False) against 33.3 ± 1.7 % (True) and 54.4 ± 8.4 % for
+    # use_thoughts=false; under `position` 6.1 % for all three.
+    wae_trains_thoughts: bool = False
     verify_weight: float = 0.1
     ema_decay: float = 0.994
     # Active slots grow over [start, end): see `active_thought_slots`.

@@ -67,9 +67,11 @@ def imq_mmd(z: Tensor, prior: Tensor, scales: tuple[float, ...]) -> Tensor:
         raise ValueError(
             f"imq_mmd needs n >= 2 codes and as many prior samples, got {n} and {prior.shape[0]}"
         )
-    off_diagonal = ~torch.eye(n, dtype=torch.bool, device=z.device)
-    k_zz = imq_kernel(z, z, scales)[off_diagonal].sum() / (n * (n - 1))
-    k_pp = imq_kernel(prior, prior, scales)[off_diagonal].sum() / (n * (n - 1))
+    def off_diagonal_mean(kernel: Tensor) -> Tensor:
+        return (kernel.sum() - kernel.diagonal().sum()) / (n * (n - 1))
+
+    k_zz = off_diagonal_mean(imq_kernel(z, z, scales))
+    k_pp = off_diagonal_mean(imq_kernel(prior, prior, scales))
     k_zp = imq_kernel(z, prior, scales).sum() / (n * n)
     return k_zz + k_pp - 2.0 * k_zp
 

@@ -13,7 +13,6 @@ One training step (paper, section "Continuous Reasoning"):
 The losses live in `losses.py`, the thought modules in `thoughts.py`.
 """
 
-import copy
 import json
 import logging
 import os
@@ -35,12 +34,15 @@ from torch import Tensor, nn
 
 from .backbone import CRPaliGemmaWithExpert, gemma_config
 from .configuration_cr import CRConfig
+from .ema import EMA, teacher_copy
 from .hub import model_card, push_folder, write_hub_folder
 from .losses import flow_matching_target, global_imq_mmd, masked_velocity_loss, reconstruction_loss
+from .kv_cache import KVCache, gemma_pass
 from .thoughts import ThoughtInterface
 
 STUDENT_FILE = "model.safetensors"
 TEACHER_FILE = "teacher.safetensors"
+EMA_RESIDUAL = "ema_residual."  # teacher.safetensors keys of the EMA's bfloat16 residuals
 # Keys a π0.5 checkpoint cannot have: the thought interface, the curriculum's step counter and
 # the training noise stream.
 POLICY_BUFFERS = ("training_step", "rng_state")
@@ -70,13 +72,13 @@ def suffix_attention_mask(context_pad: Tensor, suffix_pad: Tensor, suffix_att: T
 
 @dataclass
 class Context:
-    """What the action expert attends to: the VLM's KV cache and which of its entries are valid.
+    """What the action expert attends to: the VLM's KV cache (`kv_cache.py`) and which of its entries are valid.
 
     `pad` (B, L) grows by one True column per committed thought; the next position id of a
     sample is its number of valid entries.
     """
 
-    cache: object
+    cache: KVCache
     pad: Tensor
 
     @property
@@ -139,19 +141,18 @@ class CRModel(PI05Pytorch):
         )
 
     def gradient_checkpointing_enable(self):
-        """Checkpoint the vision tower and π0.5's embedding and projection functions.
-
-        π0.5 checkpoints its single joint pass; CR's Gemma passes read and extend a KV cache,
-        which transformers' checkpointing switches off, so those are not checkpointed.
-        """
+        """Checkpoint the vision tower, π0.5's embedding and projection functions and every Gemma
+        pass layer by layer with its KV cache (`kv_cache.gemma_pass`), student and teacher."""
         self.gradient_checkpointing_enabled = True
         self.paligemma_with_expert.paligemma.model.vision_tower.gradient_checkpointing = True
 
     @property
-    def vlm_dtype(self) -> torch.dtype:
-        return self.paligemma_with_expert.paligemma.model.language_model.layers[
-            0
-        ].self_attn.q_proj.weight.dtype
+    def vlm(self):
+        return self.paligemma_with_expert.paligemma.model.language_model
+
+    @property
+    def expert(self):
+        return self.paligemma_with_expert.gemma_expert.model
 
     def embed_suffix(self, noisy_actions, timestep):
         """π0.5's suffix embedding with the chunk-causal block structure."""
@@ -159,17 +160,21 @@ class CRModel(PI05Pytorch):
         att_masks = self._suffix_block_starts[None, :].expand(embs.shape[0], -1)
         return embs, pad_masks, att_masks, adarms_cond
 
-    def _vlm_pass(
-        self, embeds: Tensor, mask_2d: Tensor, position_ids: Tensor, cache
-    ) -> tuple[Tensor, object]:
-        (hidden, _), cache = self.paligemma_with_expert.forward(
-            attention_mask=prepare_attention_masks_4d(mask_2d),
-            position_ids=position_ids,
-            past_key_values=cache,
-            inputs_embeds=[embeds, None],
-            use_cache=True,
+    def gemma_pass(
+        self, gemma, embeds: Tensor, mask_2d: Tensor, position_ids: Tensor, cache: KVCache, commit: int, adarms_cond=None
+    ) -> Tensor:
+        """New tokens (B, m, D) through the VLM or the expert over `cache`; the first `commit`
+        are committed to it. Checkpointed per layer when enabled and gradients are on."""
+        return gemma_pass(
+            gemma,
+            embeds,
+            prepare_attention_masks_4d(mask_2d),
+            position_ids,
+            cache,
+            commit,
+            adarms_cond,
+            checkpoint=self.gradient_checkpointing_enabled and torch.is_grad_enabled(),
         )
-        return hidden, cache
 
     def encode_prefix(
         self, images, img_masks, tokens, masks, query: Tensor | None = None
@@ -178,6 +183,7 @@ class CRModel(PI05Pytorch):
         thoughts. A slot query (B, 1, D) may ride along as a read: it sees the whole prefix, is
         left out of the cache, and its final hidden state (B, 1, D) is returned."""
         embs, pad, att = self.embed_prefix(images, img_masks, tokens, masks)
+        length = pad.shape[1]
         if query is not None:
             ones = torch.ones_like(pad[:, :1])
             embs, pad, att = (
@@ -185,27 +191,24 @@ class CRModel(PI05Pytorch):
                 torch.cat([pad, ones], 1),
                 torch.cat([att, ones], 1),
             )
-        hidden, cache = self._vlm_pass(embs, make_att_2d_masks(pad, att), torch.cumsum(pad, dim=1) - 1, None)
-        if query is None:
-            return Context(cache=cache, pad=pad), None
-        cache.crop(pad.shape[1] - 1)
-        return Context(cache=cache, pad=pad[:, :-1]), hidden[:, -1:]
+        cache = KVCache(len(self.vlm.layers))
+        mask, positions = make_att_2d_masks(pad, att), torch.cumsum(pad, dim=1) - 1
+        hidden = self.gemma_pass(self.vlm, embs, mask, positions, cache, commit=length)
+        return Context(cache=cache, pad=pad[:, :length]), None if query is None else hidden[:, -1:]
 
     def _append(self, context: Context, embeds: Tensor, read_last: bool) -> Tensor:
         """New tokens (B, m, D) after the context at the next positions, each its own attention
         block: token j sees the valid context, the new tokens before it and itself. All are
-        committed to the cache, except the last with read_last=True (a slot query, whose keys
-        and values are cropped off again). Returns their final hidden states (B, m, D)."""
+        committed to the cache, except the last with read_last=True (a slot query, which only
+        reads). Returns their final hidden states (B, m, D)."""
         batch, count = embeds.shape[:2]
-        length = context.cache.get_seq_length()
         new = torch.ones(batch, count, dtype=torch.bool, device=embeds.device)
         mask = torch.cat(
             [context.pad[:, None, :].expand(-1, count, -1), make_att_2d_masks(new, new.long())], dim=2
         )
         positions = context.next_position + torch.arange(count, device=embeds.device)
-        hidden, _ = self._vlm_pass(embeds.to(self.vlm_dtype), mask, positions, context.cache)
         kept = count - int(read_last)
-        context.cache.crop(length + kept)
+        hidden = self.gemma_pass(self.vlm, embeds, mask, positions, context.cache, commit=kept)
         context.pad = torch.cat([context.pad, new[:, :kept]], dim=1)
         return hidden
 
@@ -271,17 +274,10 @@ class CRModel(PI05Pytorch):
         suffix_embs, suffix_pad, suffix_att, adarms_cond = self.embed_suffix(x_t, time)
         mask = suffix_attention_mask(context.pad, suffix_pad, suffix_att)
         position_ids = context.next_position + torch.cumsum(suffix_pad, dim=1) - 1
-        length = context.cache.get_seq_length()
-        (_, suffix_out), _ = self.paligemma_with_expert.forward(
-            attention_mask=prepare_attention_masks_4d(mask),
-            position_ids=position_ids,
-            past_key_values=context.cache,
-            inputs_embeds=[None, suffix_embs],
-            use_cache=False,
-            adarms_cond=[None, adarms_cond],
+        suffix_out = self.gemma_pass(
+            self.expert, suffix_embs, mask, position_ids, context.cache, commit=0, adarms_cond=adarms_cond
         )
-        context.cache.crop(length)  # the expert appends its tokens to the cache it reads
-        return self.action_out_proj(suffix_out[:, -self.config.chunk_size :].float())
+        return self.action_out_proj(suffix_out.float())
 
     def forward(
         self, images, img_masks, tokens, masks, x_t, time, num_slots
@@ -332,9 +328,10 @@ class CRPolicy(PI05Policy):
         self.init_rtc_processor()
         self.model = CRModel(config, rtc_processor=self.rtc_processor)
         self.register_buffer("training_step", torch.zeros((), dtype=torch.long))
-        seed = int(torch.randint(0, 2**62, ()))  # from the run's seed (lerobot-train seeds first)
+        seed = int(torch.randint(0, 2**62, (), device="cpu"))  # the run's seed (lerobot-train seeds first)
         self.register_buffer("rng_state", torch.Generator().manual_seed(seed).get_state())
         self.teacher: CRModel | None = None  # built by the first training forward: see `_ensure_teacher`
+        self._ema: EMA | None = None
         self._teacher_file: str | None = None
         if config.gradient_checkpointing:
             self.model.gradient_checkpointing_enable()
@@ -350,18 +347,39 @@ class CRPolicy(PI05Policy):
 
     def _ensure_teacher(self) -> CRModel:
         """The EMA teacher, built when the policy first computes its losses, so that inference
-        (lerobot-eval, the policy server) never holds a second copy of the weights. It starts
-        as the student, or as the checkpoint's teacher.safetensors when resuming."""
+        (lerobot-eval, the policy server) never holds a second copy of the weights. It shares
+        the student's frozen parameters (`teacher_copy`) and starts as the student, or as the
+        checkpoint's teacher.safetensors when resuming."""
         if self.teacher is None:
-            teacher = copy.deepcopy(self.model).requires_grad_(False)
-            for parameter in teacher.parameters():
-                parameter.grad = None
+            teacher = teacher_copy(self.model)
             teacher.rtc_processor = None
+            ema = EMA(teacher, self.model)
             if self._teacher_file is not None:
                 device = str(next(teacher.parameters()).device)
-                load_state_dict_strictly(teacher, load_file(self._teacher_file, device=device))
-            self.teacher = teacher
+                self._load_teacher(ema, load_file(self._teacher_file, device=device))
+            self.teacher, self._ema = teacher, ema
         return self.teacher
+
+    def _teacher_state(self) -> dict[str, Tensor]:
+        """teacher.safetensors: the teacher's trained weights and the EMA's bfloat16 residuals."""
+        residuals = {EMA_RESIDUAL + name: r for name, r in self._ema.state_dict().items()}
+        return self._ema.trained_state() | residuals
+
+    def _load_teacher(self, ema: EMA, state: dict[str, Tensor]) -> None:
+        residuals = {k.removeprefix(EMA_RESIDUAL): v for k, v in state.items() if k.startswith(EMA_RESIDUAL)}
+        weights = {k: v for k, v in state.items() if not k.startswith(EMA_RESIDUAL)}
+        trained = ema.trained_state()
+        if set(weights) != set(trained):
+            raise KeyError(
+                f"{self._teacher_file} does not hold the teacher of the parameters that train now "
+                f"(missing {sorted(set(trained) - set(weights))[:10]}, unexpected "
+                f"{sorted(set(weights) - set(trained))[:10]}): resume with the run's own "
+                "freeze_vision_encoder / train_expert_only / PEFT settings"
+            )
+        with torch.no_grad():
+            for name, target in trained.items():
+                target.copy_(weights[name])
+        ema.load_state_dict(residuals)
 
     @property
     def active_thought_slots(self) -> int:
@@ -370,11 +388,10 @@ class CRPolicy(PI05Policy):
     @torch.no_grad()
     def update(self) -> None:
         """After each optimizer step: advance the curriculum and the EMA teacher,
-        theta_bar <- gamma theta_bar + (1 - gamma) theta, as one fused lerp."""
+        theta_bar <- gamma theta_bar + (1 - gamma) theta (`ema.EMA`)."""
         self.training_step += 1
-        if self.teacher is not None:
-            teacher, student = list(self.teacher.parameters()), list(self.model.parameters())
-            torch._foreach_lerp_(teacher, student, 1.0 - self.config.ema_decay)
+        if self._ema is not None:
+            self._ema.update(self.config.ema_decay)
 
     def _draw_training_noise(self, batch_size: int, num_slots: int, device) -> tuple[Tensor, Tensor, Tensor]:
         """eps (B, H, max_action_dim) ~ N(0, I), t (B,) ~ π0.5's Beta time, prior (B * N, d_z) ~ N(0, I).
@@ -382,14 +399,17 @@ class CRPolicy(PI05Policy):
         Drawn from the policy's own RNG stream (`rng_state`, saved in checkpoints), so a resumed
         run draws exactly what the uninterrupted run would, whatever else consumed the global
         RNG (LeRobot's dataloader draws from it when it restarts). The stream is shared by all
-        ranks and advanced once per step; each rank then draws with its own offset.
+        ranks and advanced once per step; each rank then draws with its own offset. π0.5's
+        samplers draw from the CPU default generator, so they run on a fork of it
+        (`fork_rng(devices=[])` restores it after); no device generator is read or reseeded.
         """
         rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
         with torch.random.fork_rng(devices=[]):
-            torch.set_rng_state(self.rng_state.cpu())
-            step_seed = int(torch.randint(0, 2**62, ()))
-            self.rng_state.copy_(torch.get_rng_state())
-            torch.manual_seed(step_seed + rank)
+            cpu = torch.default_generator
+            cpu.set_state(self.rng_state.cpu())
+            step_seed = int(torch.randint(0, 2**62, (), generator=cpu))
+            self.rng_state.copy_(cpu.get_state())
+            cpu.manual_seed(step_seed + rank)
             shape = (batch_size, self.config.chunk_size, self.config.max_action_dim)
             noise = self.model.sample_noise(shape, "cpu")
             time = self.model.sample_time(batch_size, "cpu")
@@ -525,7 +545,7 @@ class CRPolicy(PI05Policy):
         self.config._save_pretrained(save_directory)
         state_dict = state_dict if state_dict is not None else self.state_dict()
         student = {k: v for k, v in state_dict.items() if not k.startswith("teacher.")}
-        teacher = {k[len("teacher.") :]: v for k, v in state_dict.items() if k.startswith("teacher.")}
+        teacher = {} if self._ema is None else self._teacher_state()
         save_torch_state_dict(
             student, save_directory, filename_pattern="model{suffix}.safetensors", max_shard_size="1000GB"
         )

@@ -8,20 +8,13 @@ from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
 
 from lerobot_policy_cr import CRConfig
 from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy
-from tiny import tiny_batch, tiny_config
+from tiny import tiny_batch, tiny_config, train_steps
 
 
 def trained_policy(steps=2, **overrides):
     torch.manual_seed(0)
     policy = CRPolicy(tiny_config(**overrides))
-    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
-    batch = tiny_batch(policy.config)
-    for _ in range(steps):
-        loss, _ = policy(batch)
-        loss.backward()
-        optimizer.step()
-        optimizer.zero_grad()
-        policy.update()
+    train_steps(policy, torch.optim.AdamW(policy.get_optim_params(), lr=1e-2), steps)
     return policy
 
 

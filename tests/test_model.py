@@ -1,6 +1,7 @@
 import pytest
 import torch
-from lerobot.policies.common.vla_utils import make_att_2d_masks
+from torch import Tensor
+from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 
 from lerobot_policy_cr.modeling_cr import CRPolicy
 from tiny import ACTION_DIM, model_inputs, tiny_batch, tiny_config
@@ -21,8 +22,11 @@ def cache_free_thoughts(model, inputs, num_slots):
         sequence = torch.cat([embs, *tau_hats, query], dim=1)
         new = torch.ones(batch, i + 1, dtype=torch.bool)
         seq_pad, seq_att = torch.cat([pad, new], 1), torch.cat([att, new], 1)  # each slot its own block
-        hidden, _ = model._vlm_pass(
-            sequence, make_att_2d_masks(seq_pad, seq_att), torch.cumsum(seq_pad, 1) - 1, None
+        (hidden, _), _ = model.paligemma_with_expert.forward(  # π0.5's VLM pass, no cache
+            attention_mask=prepare_attention_masks_4d(make_att_2d_masks(seq_pad, seq_att)),
+            position_ids=torch.cumsum(seq_pad, 1) - 1,
+            inputs_embeds=[sequence, None],
+            use_cache=False,
         )
         tau = hidden[:, -1:].float()
         taus.append(tau)
@@ -63,8 +67,6 @@ def test_cached_action_expert_equals_joint_attention_over_prefix_thoughts_and_ac
         ones = torch.ones(2, 2, dtype=torch.bool)
         full_pad = torch.cat([pad, ones, suffix_pad], 1)
         full_att = torch.cat([att.long(), ones.long(), suffix_att.long()], 1)
-        from lerobot.policies.common.vla_utils import prepare_attention_masks_4d
-
         (_, out), _ = model.paligemma_with_expert.forward(
             attention_mask=prepare_attention_masks_4d(make_att_2d_masks(full_pad, full_att)),
             position_ids=torch.cumsum(full_pad, 1) - 1,
@@ -283,24 +285,49 @@ def test_bad_batches_are_clear_errors(mutate, message):
         policy(batch)
 
 
-def test_gradient_checkpointing_trains_with_identical_loss_and_gradients():
-    plain, checkpointed = make_policy(), make_policy(gradient_checkpointing=True)
+def _backward_saving(policy, batch) -> tuple[Tensor, list[tuple[tuple[int, ...], int]]]:
+    """One loss and backward; also (shape, bytes) of every tensor autograd saved for backward
+    outside checkpointed regions (inside one, torch.utils.checkpoint's own hooks take the
+    tensors and drop them)."""
+    saved = []
+
+    def pack(tensor):
+        saved.append((tuple(tensor.shape), tensor.numel() * tensor.element_size()))
+        return tensor
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        loss, _ = policy(batch)
+    loss.backward()
+    return loss.detach(), saved
+
+
+def test_gradient_checkpointing_covers_every_gemma_pass_with_identical_loss_and_gradients():
+    """Student (prefix, slot reads and commits, expert) and teacher (commit, expert) passes are
+    all checkpointed: no MLP activation (width 128 in gemma_tiny) is kept for backward, and the
+    loss and every student gradient equal those of the plain run."""
+    plain, checkpointed = make_policy(latent_dim=24), make_policy(latent_dim=24, gradient_checkpointing=True)
     assert checkpointed.model.gradient_checkpointing_enabled
     batch = tiny_batch(plain.config)
     results = []
     for policy in (plain, checkpointed):
         policy.train()
-        torch.manual_seed(2)
-        loss, _ = policy(batch)
-        loss.backward()
-        results.append((loss.detach(), policy.model.thoughts.slot_queries.grad.clone()))
-    assert torch.allclose(results[0][0], results[1][0], atol=1e-6)
-    assert torch.allclose(results[0][1], results[1][1], atol=1e-6)
+        policy._ensure_teacher()
+        loss, saved = _backward_saving(policy, batch)
+        grads = {n: p.grad for n, p in policy.model.named_parameters() if p.grad is not None}
+        results.append((loss, grads, saved))
+    (plain_loss, plain_grads, plain_saved), (loss, grads, saved) = results
+    assert torch.allclose(plain_loss, loss, atol=1e-6)
+    assert plain_grads.keys() == grads.keys() and len(grads) > 50
+    assert all(torch.allclose(plain_grads[n], grads[n], atol=1e-6) for n in grads)
+    mlp = 128
+    assert any(mlp in shape for shape, _ in plain_saved)
+    assert not any(mlp in shape for shape, _ in saved)
+    assert sum(n for _, n in saved) < 0.15 * sum(n for _, n in plain_saved)
 
 
 def test_bfloat16_backbone_trains_and_acts():
     policy = make_policy(dtype="bfloat16")
-    assert policy.model.vlm_dtype == torch.bfloat16
+    assert policy.model.vlm.layers[0].self_attn.q_proj.weight.dtype == torch.bfloat16
     batch = tiny_batch(policy.config)
     loss, _ = policy(batch)
     loss.backward()
@@ -361,3 +388,34 @@ def test_teacher_commits_all_codes_in_one_pass_as_if_one_by_one():
         assert torch.allclose(
             model.velocity(together, x_t, time), model.velocity(one_by_one, x_t, time), atol=1e-5
         )
+
+
+def test_training_noise_never_reseeds_a_device_generator(monkeypatch):
+    """torch.manual_seed would reseed every CUDA generator each step; the draw forks the CPU one."""
+    policy = make_policy()
+    reseeded = []
+    monkeypatch.setattr(torch.cuda, "manual_seed_all", lambda seed: reseeded.append(seed))
+    before = torch.get_rng_state()
+    policy.compute_losses(tiny_batch(policy.config))
+    assert reseeded == [] and torch.equal(torch.get_rng_state(), before)
+
+
+@pytest.mark.parametrize("trains_thoughts", [False, True])
+def test_wae_terms_reach_the_thoughts_only_when_asked(trains_thoughts):
+    """L_wae has the same value either way and the same gradient on q_phi and p_psi; by default
+    (evaluated on sg(tau)) none of it reaches tau, i.e. the slot queries and the VLM."""
+    policy = make_policy(num_thought_slots=1, wae_trains_thoughts=trains_thoughts)
+    reference = make_policy(num_thought_slots=1, wae_trains_thoughts=True)
+    grads = []
+    for p in (policy, reference):
+        losses, _ = p.compute_losses(tiny_batch(p.config))
+        (losses["wae_rec"] + losses["mmd"]).mean().backward()
+        grads.append(p.model.thoughts)
+    thoughts, literal = grads
+    for a, b in zip(thoughts.encoder.parameters(), literal.encoder.parameters(), strict=True):
+        assert torch.allclose(a.grad, b.grad, atol=1e-6)
+    vlm_grad = policy.model.vlm.layers[0].mlp.up_proj.weight.grad
+    if trains_thoughts:
+        assert thoughts.slot_queries.grad.abs().sum() > 0 and vlm_grad.abs().sum() > 0
+    else:
+        assert thoughts.slot_queries.grad is None and vlm_grad is None

@@ -84,3 +84,14 @@ def tiny_train_flags(dataset_repo_id, dataset_root, output_dir, steps: int) -> l
         "--num_workers=0",
         f"--output_dir={output_dir}",
     ]
+
+
+def train_steps(policy, optimizer, count: int) -> None:
+    """`count` training steps on the tiny batch, as lerobot-train makes them (update() after each)."""
+    batch = tiny_batch(policy.config)
+    for _ in range(count):
+        loss, _ = policy(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        policy.update()

@@ -1,0 +1,235 @@
+"""Peak memory of one training step, CR against LeRobot's π0.5 at the same dims, counted exactly.
+
+    python benchmarks/memory_cr.py            # bench (real tensors) + π0.5 size (estimated), ~10 min on 2 cores
+
+A step is what lerobot-train runs: forward, backward, gradient clipping, AdamW (foreach, as on
+a GPU), zero_grad and CR's `update()` (the EMA teacher), after one warm-up step so that the
+optimizer state and the teacher exist. Memory is counted by `LiveBytes`, a TorchDispatchMode that
+follows every tensor storage an op creates or touches (a weakref per storage): `start` is what
+lives when the step begins (weights, teacher, EMA residuals, AdamW state, batch), `peak` the
+most that lives at once. On real CPU tensors the count is exact; on
+meta tensors the same count needs no memory and estimates the π0.5 sizes (a meta tensor's
+`.item()` reads 0). The bench rows are counted both ways, which validates the estimator.
+Allocator rounding and the CUDA context are not included: on a card, leave ~10 %.
+
+Recipes: full fine-tune and the small-card recipe (`train_expert_only` + `freeze_vision_encoder`),
+both with `gradient_checkpointing=true`, at batch 8 and 32; bench size (3 cameras × 256 image
+tokens, 200 text tokens, widths a CPU runs) in float32, π0.5 size in bfloat16.
+Writes the table to stdout and everything to --output (JSON).
+"""
+
+import argparse
+import functools
+import json
+import math
+import sys
+import weakref
+from pathlib import Path
+
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_map_only
+from torch.utils.weak import WeakIdKeyDictionary
+
+sys.path.insert(0, str(Path(__file__).parent))
+from benchmark_cr import CRRunner, Pi05Baseline, cr_config, make_batch
+from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+from torch.nn.functional import pad
+
+RECIPES = {
+    "full fine-tune": dict(gradient_checkpointing=True),
+    "expert only": dict(gradient_checkpointing=True, train_expert_only=True, freeze_vision_encoder=True),
+}
+BATCHES = (8, 32)
+MODELS = ("pi05", "cr")
+MODEL_NAMES = {"pi05": "π0.5", "cr": "CR"}
+CARDS_GIB = (24, 40, 80)
+USABLE = 0.9  # of a card, for the CUDA context, allocator rounding and fragmentation
+GIB = 2**30
+
+
+class MetaItems(TorchDispatchMode):
+    """`.item()` on a meta tensor (the vocabulary check, logged losses) cannot read a value: 0."""
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func is torch.ops.aten._local_scalar_dense.default and args[0].is_meta:
+            return 0
+        return func(*args, **(kwargs or {}))
+
+
+class LiveBytes(MetaItems):
+    """The bytes of every live tensor storage that an op creates or touches, and their peak.
+
+    Each storage is counted once, from the first op that sees it until it is freed (a weakref
+    callback); tensors alive before the mode starts count once `track` is called on them.
+    (PyTorch's MemTracker counts the same way but refuses a module called twice in a step, as
+    the vision tower is, once per camera.)
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.storages = WeakIdKeyDictionary()
+        self.current = self.peak = 0
+
+    def track(self, tensor: torch.Tensor) -> None:
+        storage = tensor.untyped_storage()
+        if storage in self.storages:
+            return
+        size = storage.nbytes()
+        self.storages[storage] = weakref.ref(storage, functools.partial(self._free, size))
+        self.current += size
+        self.peak = max(self.peak, self.current)
+
+    def _free(self, size: int, _) -> None:
+        self.current -= size
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = super().__torch_dispatch__(func, types, args, kwargs)
+        tree_map_only(torch.Tensor, self.track, (args, kwargs, out))
+        return out
+
+
+def build(model: str, size: str, recipe: str, meta: bool):
+    """A runner whose `train_step` is one lerobot-train step, its AdamW foreach as on a GPU."""
+    config = cr_config(size, **RECIPES[recipe])
+    config.dtype = "bfloat16" if size == "full" else "float32"
+    config.device = "meta" if meta else "cpu"
+    with torch.device(config.device):
+        runner = Pi05Baseline(config) if model == "pi05" else CRRunner(config)
+    module = runner.model if model == "pi05" else runner.policy
+    if model == "cr":  # the policy's step counter and noise stream are read on the CPU
+        module.training_step = torch.zeros((), dtype=torch.long)
+        module.rng_state = torch.Generator().manual_seed(0).get_state()
+    trained = [p for p in module.parameters() if p.requires_grad]
+    runner.optimizer = torch.optim.AdamW(trained, lr=1e-5, foreach=True)
+    return runner, module, config, trained
+
+
+def clipped(runner, trained):
+    """The runner's step with LeRobot's gradient clipping before AdamW."""
+    step = runner.optimizer.step
+
+    def step_with_clip():
+        torch.nn.utils.clip_grad_norm_(trained, 1.0)
+        step()
+
+    runner.optimizer.step = step_with_clip
+
+
+def training_step(model: str, runner, config, batch_size: int):
+    """The batch and one step on it; π0.5's includes its image preprocessing, as CR's does."""
+    batch = make_batch(config, batch_size)
+    if model == "cr":
+        return batch, lambda: runner.train_step(batch)
+
+    def step():
+        images, masks = PI05Policy._preprocess_images(runner, batch)
+        language = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+        actions = pad(batch["action"], (0, config.max_action_dim - batch["action"].shape[-1]))
+        runner.train_step((images, masks, *language), actions)
+
+    return batch, step
+
+
+def measure(size: str, recipe: str, batch_size: int, model: str, meta: bool) -> dict:
+    runner, module, config, trained = build(model, size, recipe, meta)
+    clipped(runner, trained)
+    batch, train = training_step(model, runner, config, batch_size)
+    with MetaItems():  # warm-up: AdamW state, CR's teacher
+        train()
+    ema = getattr(module, "_ema", None)
+    residuals = list(ema.residuals.values()) if ema is not None else []
+    state = [t for group in runner.optimizer.state.values() for t in group.values() if isinstance(t, torch.Tensor)]
+    counter = LiveBytes()
+    for tensor in (*module.parameters(), *module.buffers(), *state, *residuals, *batch.values()):
+        counter.track(tensor)
+    start = counter.current
+    with counter:
+        train()
+    peak = counter.peak
+    teacher = 0  # what the EMA teacher adds: its own (trained) weights and the bf16 residuals
+    if ema is not None:
+        teacher = sum(t.numel() * t.element_size() for t in (*ema.trained_state().values(), *residuals))
+    return {"start_bytes": start, "peak_bytes": peak, "step_bytes": peak - start, "teacher_bytes": teacher}
+
+
+def cells() -> list[tuple[str, str, int, str, bool]]:
+    """(size, recipe, batch, model, meta): bench counted for real and on meta, π0.5 size on meta,
+    plus bench batch 4 (issue 11's goal)."""
+    out = [("bench", "full fine-tune", 4, model, False) for model in MODELS]
+    for size in ("bench", "full"):
+        for recipe in RECIPES:
+            for batch in BATCHES:
+                for meta in (False, True) if size == "bench" else (True,):
+                    out += [(size, recipe, batch, model, meta) for model in MODELS]
+    return out
+
+
+def largest_batch(peaks: dict[int, float], card_gib: int) -> int:
+    """Peak is linear in the batch (weights + per-sample activations): the largest batch whose
+    peak fits USABLE of the card, from the peaks at two batch sizes."""
+    (b1, p1), (b2, p2) = sorted(peaks.items())
+    per_sample = (p2 - p1) / (b2 - b1)
+    return max(0, math.floor((USABLE * card_gib * GIB - (p1 - per_sample * b1)) / per_sample))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--output", default=str(Path(__file__).with_name("results") / "memory.json"))
+    parser.add_argument("--fresh", action="store_true", help="recount every cell (default: reuse --output's)")
+    args = parser.parse_args()
+    output = Path(args.output)
+    previous = {} if args.fresh or not output.exists() else json.loads(output.read_text())
+    rows = {tuple(r["cell"]): r for r in previous.get("rows", [])}
+    print(f"{'size':<6}{'recipe':<16}{'batch':>6}{'model':>6}{'start':>10}{'peak':>10}{'step':>10}  MiB")
+    for cell in cells():
+        if cell not in rows:
+            rows[cell] = {"cell": list(cell), **measure(*cell)}
+            output.parent.mkdir(parents=True, exist_ok=True)  # a stopped run continues from here
+            output.write_text(json.dumps({"rows": list(rows.values())}, indent=2))
+        size, recipe, batch, model, meta = cell
+        row = rows[cell]
+        counts = "".join(f"{row[k] / 2**20:>10.1f}" for k in ("start_bytes", "peak_bytes", "step_bytes"))
+        print(f"{size:<6}{recipe:<16}{batch:>6}{model:>6}{counts}" + ("  meta" if meta else ""), flush=True)
+    report = summary(rows)
+    print(report["text"])
+    output.write_text(json.dumps({"command": "python benchmarks/memory_cr.py", "rows": list(rows.values()), **report}, indent=2))
+    print(f"\nwrote {output}")
+
+
+def summary(rows: dict[tuple, dict]) -> dict:
+    """The estimator check, the bench ratios, the π0.5-size table (markdown) and the goals."""
+    text = ["\nestimator check, bench: meta count / real count of the peak"]
+    for (size, recipe, batch, model, meta), row in rows.items():
+        if size == "bench" and meta:
+            real = rows[(size, recipe, batch, model, False)]
+            text.append(f"  {recipe:<16} batch {batch:>2} {model:<5} {row['peak_bytes'] / real['peak_bytes']:.4f}")
+    text.append("\nbench (real): step memory above the start, CR / π0.5 (issue 11's goal, full fine-tune at batch 4: <= 1.3)")
+    for (size, recipe, batch, model, meta), row in rows.items():
+        if size == "bench" and not meta and model == "cr":
+            pi05 = rows[(size, recipe, batch, "pi05", meta)]
+            text.append(f"  {recipe:<16} batch {batch:>2}: {row['step_bytes'] / pi05['step_bytes']:.2f}")
+    lines = ["| recipe | model | peak, batch 8 | peak, batch 32 | " + " | ".join(f"{c} GB" for c in CARDS_GIB) + " |"]
+    lines.append("|---" * (4 + len(CARDS_GIB)) + "|")
+    largest = {}
+    for recipe in RECIPES:
+        for model in MODELS:
+            peaks = {b: rows[("full", recipe, b, model, True)]["peak_bytes"] for b in BATCHES}
+            largest[f"{recipe} / {model}"] = fits = [largest_batch(peaks, card) for card in CARDS_GIB]
+            cells_ = [f"{peaks[b] / GIB:.1f} GiB" for b in BATCHES] + [str(n) for n in fits]
+            lines.append(f"| {recipe} | {MODEL_NAMES[model]} | " + " | ".join(cells_) + " |")
+    text.append(f"\nπ0.5 size, bfloat16, estimated; the largest batch whose peak fits {USABLE:.0%} of a card:")
+    text += lines
+    for recipe in RECIPES:
+        cr, pi05 = rows[("full", recipe, 32, "cr", True)], rows[("full", recipe, 32, "pi05", True)]
+        goal = 1.1 * pi05["peak_bytes"] + cr["teacher_bytes"]
+        text.append(
+            f"goal ({recipe}, batch 32): CR {cr['peak_bytes'] / GIB:.1f} GiB <= 1.1 × π0.5 {pi05['peak_bytes'] / GIB:.1f}"
+            f" + teacher and EMA residuals {cr['teacher_bytes'] / GIB:.1f} = {goal / GIB:.1f} GiB: "
+            + ("met" if cr["peak_bytes"] <= goal else "NOT met")
+        )
+    return {"text": "\n".join(text), "table_markdown": "\n".join(lines), "largest_batch": largest}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,92 @@
+"""The EMA teacher (paper, "Reusable reasoning through self-verification"):
+
+    theta_bar <- gamma theta_bar + (1 - gamma) theta     after every optimizer step.
+
+`teacher_copy` builds the teacher; `EMA` updates it and holds what the update keeps besides the
+teacher's weights.
+"""
+
+import copy
+
+import torch
+from torch import Tensor, nn
+
+# bfloat16 tensors are updated in flat chunks of this many elements, so the float32 temporaries
+# stay small (PaliGemma's token embedding alone has 527 M).
+CHUNK = 2**24
+
+
+def teacher_copy(student: nn.Module) -> nn.Module:
+    """A frozen deep copy of `student` whose parameters that do not train (requires_grad=False:
+    `freeze_vision_encoder`, `train_expert_only`, a LoRA base) are the student's own tensors: the
+    EMA of a constant is that constant, so the teacher costs one copy of what trains."""
+    shared = {id(p): p for p in student.parameters() if not p.requires_grad}
+    teacher = copy.deepcopy(student, memo=shared).requires_grad_(False)
+    for parameter in teacher.parameters():
+        parameter.grad = None
+    return teacher
+
+
+class EMA:
+    """theta_bar <- gamma theta_bar + (1 - gamma) theta over the parameters that train, by name.
+
+    float32 parameters take one fused lerp. In bfloat16 that lerp does nothing: an increment of
+    (1 - gamma) = 0.006 of the gap is below half an ulp (~0.2 % of |w|) unless the gap exceeds a
+    third of |w|, so the teacher would stay where it started. Each trained bfloat16 parameter
+    therefore keeps a bfloat16 residual r beside the teacher's weight w (compensated, Kahan
+    summation): e = w + r is the EMA, updated in float32 chunk by chunk,
+
+        e' = e + (1 - gamma)(theta - e),    w' = bf16(e'),    r' = bf16(e' - w').
+
+    w is e rounded to bfloat16 (within one ulp of a float32 EMA; tested), computed with the
+    student's precision. The residual costs 2 bytes per trained bfloat16 weight; a float32 master
+    copy would cost 4, and stochastic rounding, free, leaves each weight a random walk of a few
+    ulps (std ~ 0.5 ulp / sqrt(2 (1 - gamma)) ~ 4.6 ulp). `state_dict` holds the residuals, saved
+    with the teacher, so a resumed run continues exactly.
+    """
+
+    def __init__(self, teacher: nn.Module, student: nn.Module):
+        trained = dict(teacher.named_parameters())
+        self.pairs = {
+            name: (trained[name], parameter)
+            for name, parameter in student.named_parameters()
+            if parameter.requires_grad
+        }
+        self.residuals = {
+            name: torch.zeros_like(target)
+            for name, (target, _) in self.pairs.items()
+            if target.dtype == torch.bfloat16
+        }
+
+    @torch.no_grad()
+    def update(self, decay: float) -> None:
+        weight = 1.0 - decay
+        plain = [pair for name, pair in self.pairs.items() if name not in self.residuals]
+        if plain:
+            targets, sources = zip(*plain, strict=True)
+            torch._foreach_lerp_(list(targets), list(sources), weight)
+        for name, residual in self.residuals.items():
+            target, source = self.pairs[name]
+            chunks = (t.view(-1).split(CHUNK) for t in (target, residual, source))
+            for w, r, theta in zip(*chunks, strict=True):
+                exact = w.float().add_(r).lerp_(theta.float(), weight)
+                w.copy_(exact)
+                r.copy_(exact.sub_(w))
+
+    def trained_state(self) -> dict[str, Tensor]:
+        """The teacher's trained weights by name (what the teacher does not share with the student)."""
+        return {name: target for name, (target, _) in self.pairs.items()}
+
+    def state_dict(self) -> dict[str, Tensor]:
+        return dict(self.residuals)
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        if set(state) != set(self.residuals):
+            raise KeyError(
+                "The checkpoint's EMA residuals do not match the bfloat16 parameters that train: "
+                f"missing {sorted(set(self.residuals) - set(state))[:10]}, unexpected "
+                f"{sorted(set(state) - set(self.residuals))[:10]}"
+            )
+        with torch.no_grad():
+            for name, residual in self.residuals.items():
+                residual.copy_(state[name])

@@ -1,0 +1,121 @@
+"""The EMA teacher in bfloat16, its shared frozen weights and its checkpoint."""
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from lerobot_policy_cr.modeling_cr import EMA_RESIDUAL, CRPolicy
+from tiny import tiny_batch, tiny_config, train_steps
+
+
+def make_policy(**overrides) -> CRPolicy:
+    torch.manual_seed(0)
+    policy = CRPolicy(tiny_config(**overrides))
+    policy.train()
+    policy._ensure_teacher()
+    return policy
+
+
+def trained_teacher_params(policy) -> dict[str, torch.Tensor]:
+    teacher = dict(policy.teacher.named_parameters())
+    return {n: teacher[n] for n, p in policy.model.named_parameters() if p.requires_grad}
+
+
+def move_student(policy, scale: float, seed: int) -> None:
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in policy.model.parameters():
+            if p.requires_grad:
+                noise = torch.randn(p.shape, generator=generator).to(p.dtype)
+                p.mul_(1 + scale * noise)
+
+
+def bf16_ulp(x: torch.Tensor) -> torch.Tensor:
+    """The spacing of bfloat16 numbers (8 significant bits) at |x|."""
+    return torch.exp2(torch.floor(torch.log2(x.abs().clamp(min=1e-30))) - 7)
+
+
+def test_bfloat16_teacher_follows_a_float32_reference_ema_to_bf16_resolution():
+    """k updates against a student that moves: every trained bf16 teacher weight stays within one
+    ulp of the float32 EMA and closes the gap like it (a bf16 lerp by 0.006 closes none)."""
+    policy = make_policy(dtype="bfloat16")
+    teacher = trained_teacher_params(policy)
+    bf16 = {n for n, t in teacher.items() if t.dtype == torch.bfloat16}
+    assert len(bf16) > 20  # the Gemma layers; vision tower, norms and CR's modules stay float32
+    reference = {n: t.detach().double() for n, t in teacher.items()}
+    start = {n: r.clone() for n, r in reference.items()}
+    student = dict(policy.model.named_parameters())
+    gamma = policy.config.ema_decay
+    for step in range(100):
+        if step % 25 == 0:
+            move_student(policy, 0.02, seed=step)
+        policy.update()
+        for n in reference:
+            reference[n] += (1 - gamma) * (student[n].detach().double() - reference[n])
+    closed, exact = [], []
+    for n in bf16:
+        error = (teacher[n].double() - reference[n]).abs()
+        assert (error <= bf16_ulp(reference[n]).double()).all(), n
+        moving = (reference[n] - start[n]).abs() > 4 * bf16_ulp(start[n]).double()
+        closed.append(((teacher[n].double() - start[n])[moving] / (reference[n] - start[n])[moving]).mean())
+        exact.append((teacher[n] == reference[n].to(torch.bfloat16)).float().mean())
+    assert min(closed) > 0.97 and max(closed) < 1.03
+    assert torch.stack(exact).mean() > 0.99  # nearly every weight is the reference rounded to bf16
+
+
+def test_float32_update_is_one_exact_lerp_and_keeps_no_residual():
+    policy = make_policy(ema_decay=0.75)
+    assert policy._ema.state_dict() == {}
+    move_student(policy, 0.5, seed=1)
+    before = {n: t.detach().clone() for n, t in trained_teacher_params(policy).items()}
+    student = dict(policy.model.named_parameters())
+    policy.update()
+    for n, t in trained_teacher_params(policy).items():
+        assert torch.allclose(t - before[n], 0.25 * (student[n] - before[n]), atol=1e-6)
+    assert int(policy.training_step) == 1
+
+
+def test_frozen_parameters_are_shared_and_only_trained_ones_are_saved(tmp_path):
+    policy = make_policy(freeze_vision_encoder=True, train_expert_only=True)
+    student, teacher = dict(policy.model.named_parameters()), dict(policy.teacher.named_parameters())
+    frozen = {n for n, p in student.items() if not p.requires_grad}
+    assert any("vision_tower" in n for n in frozen) and any("language_model" in n for n in frozen)
+    assert all(teacher[n] is student[n] for n in frozen)
+    assert all(teacher[n].data_ptr() != student[n].data_ptr() for n in student if n not in frozen)
+    policy.save_pretrained(tmp_path)
+    assert set(load_file(tmp_path / "teacher.safetensors")) == set(student) - frozen
+    loaded = CRPolicy.from_pretrained(tmp_path)
+    loaded.train()
+    loaded._ensure_teacher()
+    assert all(dict(loaded.teacher.named_parameters())[n] is p for n, p in loaded.model.named_parameters()
+               if not p.requires_grad)  # fmt: skip
+
+
+@pytest.mark.parametrize("dtype", ["bfloat16", "float32"])
+def test_resume_continues_the_teacher_and_its_residuals_exactly(tmp_path, dtype):
+    policy = make_policy(dtype=dtype)
+    optimizer = torch.optim.SGD(policy.get_optim_params(), lr=0.05)
+    train_steps(policy, optimizer, 3)
+    policy.save_pretrained(tmp_path)
+    saved = load_file(tmp_path / "teacher.safetensors")
+    residuals = {k for k in saved if k.startswith(EMA_RESIDUAL)}
+    assert bool(residuals) == (dtype == "bfloat16")
+    resumed = CRPolicy.from_pretrained(tmp_path)
+    resumed.train()
+    resumed_optimizer = torch.optim.SGD(resumed.get_optim_params(), lr=0.05)
+    train_steps(policy, optimizer, 2)
+    train_steps(resumed, resumed_optimizer, 2)
+    for (name, a), b in zip(policy.teacher.state_dict().items(), resumed.teacher.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    for name, residual in policy._ema.state_dict().items():
+        assert torch.equal(residual, resumed._ema.state_dict()[name]), name
+
+
+def test_a_teacher_file_of_other_trained_parameters_is_an_error(tmp_path):
+    make_policy(train_expert_only=True).save_pretrained(tmp_path)
+    config = CRPolicy.from_pretrained(tmp_path).config
+    config.train_expert_only = False
+    loaded = CRPolicy.from_pretrained(tmp_path, config=config)
+    loaded.train()
+    with pytest.raises(KeyError, match="train_expert_only"):
+        loaded(tiny_batch(loaded.config))
