@@ -97,6 +97,7 @@ class Pi05Baseline:
         self.optimizer = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=1e-5)
 
     def train_step(self, inputs, actions):
+        self.model.train()  # as lerobot-train; PI05Policy.predict_action_chunk sets eval()
         noise = self.model.sample_noise(actions.shape, actions.device)
         time_ = self.model.sample_time(actions.shape[0], actions.device)
         losses = PI05Pytorch.forward(self.model, *inputs, actions, noise, time_)
@@ -106,6 +107,7 @@ class Pi05Baseline:
 
     @torch.no_grad()
     def infer(self, inputs):
+        self.model.eval()
         return PI05Pytorch.sample_actions(self.model, *inputs)
 
     def parameters(self):

@@ -5,7 +5,7 @@
 A step is what lerobot-train runs: forward, backward, gradient clipping, AdamW (foreach, as on
 a GPU), zero_grad and CR's `update()` (the EMA teacher), after one warm-up step so that the
 optimizer state and the teacher exist. Memory is counted by `LiveBytes`, a TorchDispatchMode that
-follows every tensor storage an op creates or touches (a weakref per storage): `start` is what
+follows every tensor storage an op returns (a weakref per storage): `start` is what
 lives when the step begins (weights, teacher, EMA residuals, AdamW state, batch), `peak` the
 most that lives at once. On real CPU tensors the count is exact; on
 meta tensors the same count needs no memory and estimates the π0.5 sizes (a meta tensor's
@@ -58,9 +58,9 @@ class MetaItems(TorchDispatchMode):
 
 
 class LiveBytes(MetaItems):
-    """The bytes of every live tensor storage that an op creates or touches, and their peak.
+    """The bytes of every live tensor storage, and their peak.
 
-    Each storage is counted once, from the first op that sees it until it is freed (a weakref
+    Each storage is counted once, from the op that returns it until it is freed (a weakref
     callback); tensors alive before the mode starts count once `track` is called on them.
     (PyTorch's MemTracker counts the same way but refuses a module called twice in a step, as
     the vision tower is, once per camera.)
@@ -85,7 +85,7 @@ class LiveBytes(MetaItems):
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         out = super().__torch_dispatch__(func, types, args, kwargs)
-        tree_map_only(torch.Tensor, self.track, (args, kwargs, out))
+        tree_map_only(torch.Tensor, self.track, out)
         return out
 
 
@@ -139,7 +139,9 @@ def measure(size: str, recipe: str, batch_size: int, model: str, meta: bool) -> 
         train()
     ema = getattr(module, "_ema", None)
     residuals = list(ema.residuals.values()) if ema is not None else []
-    state = [t for group in runner.optimizer.state.values() for t in group.values() if isinstance(t, torch.Tensor)]
+    state = [
+        t for group in runner.optimizer.state.values() for t in group.values() if isinstance(t, torch.Tensor)
+    ]
     counter = LiveBytes()
     for tensor in (*module.parameters(), *module.buffers(), *state, *residuals, *batch.values()):
         counter.track(tensor)
@@ -174,7 +176,9 @@ def largest_batch(peaks: dict[int, float], card_gib: int) -> int:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--output", default=str(Path(__file__).with_name("results") / "memory.json"))
     parser.add_argument("--fresh", action="store_true", help="recount every cell (default: reuse --output's)")
     args = parser.parse_args()
@@ -193,7 +197,11 @@ def main():
         print(f"{size:<6}{recipe:<16}{batch:>6}{model:>6}{counts}" + ("  meta" if meta else ""), flush=True)
     report = summary(rows)
     print(report["text"])
-    output.write_text(json.dumps({"command": "python benchmarks/memory_cr.py", "rows": list(rows.values()), **report}, indent=2))
+    output.write_text(
+        json.dumps(
+            {"command": "python benchmarks/memory_cr.py", "rows": list(rows.values()), **report}, indent=2
+        )
+    )
     print(f"\nwrote {output}")
 
 
@@ -203,13 +211,21 @@ def summary(rows: dict[tuple, dict]) -> dict:
     for (size, recipe, batch, model, meta), row in rows.items():
         if size == "bench" and meta:
             real = rows[(size, recipe, batch, model, False)]
-            text.append(f"  {recipe:<16} batch {batch:>2} {model:<5} {row['peak_bytes'] / real['peak_bytes']:.4f}")
-    text.append("\nbench (real): step memory above the start, CR / π0.5 (issue 11's goal, full fine-tune at batch 4: <= 1.3)")
+            text.append(
+                f"  {recipe:<16} batch {batch:>2} {model:<5} {row['peak_bytes'] / real['peak_bytes']:.4f}"
+            )
+    text.append(
+        "\nbench (real): step memory above the start, CR / π0.5 (issue 11's goal, full fine-tune at batch 4: <= 1.3)"
+    )
     for (size, recipe, batch, model, meta), row in rows.items():
         if size == "bench" and not meta and model == "cr":
             pi05 = rows[(size, recipe, batch, "pi05", meta)]
             text.append(f"  {recipe:<16} batch {batch:>2}: {row['step_bytes'] / pi05['step_bytes']:.2f}")
-    lines = ["| recipe | model | peak, batch 8 | peak, batch 32 | " + " | ".join(f"{c} GB" for c in CARDS_GIB) + " |"]
+    lines = [
+        "| recipe | model | peak, batch 8 | peak, batch 32 | "
+        + " | ".join(f"{c} GB" for c in CARDS_GIB)
+        + " |"
+    ]
     lines.append("|---" * (4 + len(CARDS_GIB)) + "|")
     largest = {}
     for recipe in RECIPES:
@@ -218,7 +234,9 @@ def summary(rows: dict[tuple, dict]) -> dict:
             largest[f"{recipe} / {model}"] = fits = [largest_batch(peaks, card) for card in CARDS_GIB]
             cells_ = [f"{peaks[b] / GIB:.1f} GiB" for b in BATCHES] + [str(n) for n in fits]
             lines.append(f"| {recipe} | {MODEL_NAMES[model]} | " + " | ".join(cells_) + " |")
-    text.append(f"\nπ0.5 size, bfloat16, estimated; the largest batch whose peak fits {USABLE:.0%} of a card:")
+    text.append(
+        f"\nπ0.5 size, bfloat16, estimated; the largest batch whose peak fits {USABLE:.0%} of a card:"
+    )
     text += lines
     for recipe in RECIPES:
         cr, pi05 = rows[("full", recipe, 32, "cr", True)], rows[("full", recipe, 32, "pi05", True)]

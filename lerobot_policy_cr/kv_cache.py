@@ -88,7 +88,16 @@ def gemma_pass(
     position_embeddings = gemma.rotary_emb(hidden, position_ids)
     new = []
     for layer, keys, values in zip(gemma.layers, cache.keys, cache.values, strict=True):
-        args = (layer, hidden, tuple(keys), tuple(values), mask, position_ids, position_embeddings, adarms_cond)
+        args = (
+            layer,
+            hidden,
+            tuple(keys),
+            tuple(values),
+            mask,
+            position_ids,
+            position_embeddings,
+            adarms_cond,
+        )
         if checkpoint:
             hidden, k, v = checkpointed(layer_with_kv, *args, use_reentrant=False, preserve_rng_state=False)
         else:

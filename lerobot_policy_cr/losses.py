@@ -67,6 +67,7 @@ def imq_mmd(z: Tensor, prior: Tensor, scales: tuple[float, ...]) -> Tensor:
         raise ValueError(
             f"imq_mmd needs n >= 2 codes and as many prior samples, got {n} and {prior.shape[0]}"
         )
+
     def off_diagonal_mean(kernel: Tensor) -> Tensor:
         return (kernel.sum() - kernel.diagonal().sum()) / (n * (n - 1))
 

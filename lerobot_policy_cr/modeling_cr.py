@@ -141,10 +141,10 @@ class CRModel(PI05Pytorch):
         )
 
     def gradient_checkpointing_enable(self):
-        """Checkpoint the vision tower, π0.5's embedding and projection functions and every Gemma
-        pass layer by layer with its KV cache (`kv_cache.gemma_pass`), student and teacher."""
+        """Checkpoint π0.5's embedding and projection functions (the vision tower runs inside
+        its image embedding) and every Gemma pass layer by layer with its KV cache
+        (`kv_cache.gemma_pass`), student and teacher alike."""
         self.gradient_checkpointing_enabled = True
-        self.paligemma_with_expert.paligemma.model.vision_tower.gradient_checkpointing = True
 
     @property
     def vlm(self):
@@ -161,7 +161,14 @@ class CRModel(PI05Pytorch):
         return embs, pad_masks, att_masks, adarms_cond
 
     def gemma_pass(
-        self, gemma, embeds: Tensor, mask_2d: Tensor, position_ids: Tensor, cache: KVCache, commit: int, adarms_cond=None
+        self,
+        gemma,
+        embeds: Tensor,
+        mask_2d: Tensor,
+        position_ids: Tensor,
+        cache: KVCache,
+        commit: int,
+        adarms_cond=None,
     ) -> Tensor:
         """New tokens (B, m, D) through the VLM or the expert over `cache`; the first `commit`
         are committed to it. Checkpointed per layer when enabled and gradients are on."""

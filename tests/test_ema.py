@@ -105,7 +105,9 @@ def test_resume_continues_the_teacher_and_its_residuals_exactly(tmp_path, dtype)
     resumed_optimizer = torch.optim.SGD(resumed.get_optim_params(), lr=0.05)
     train_steps(policy, optimizer, 2)
     train_steps(resumed, resumed_optimizer, 2)
-    for (name, a), b in zip(policy.teacher.state_dict().items(), resumed.teacher.state_dict().values(), strict=True):
+    for (name, a), b in zip(
+        policy.teacher.state_dict().items(), resumed.teacher.state_dict().values(), strict=True
+    ):
         assert torch.equal(a, b), name
     for name, residual in policy._ema.state_dict().items():
         assert torch.equal(residual, resumed._ema.state_dict()[name]), name
