@@ -63,8 +63,8 @@ def reusability_losses(
         raise ValueError(
             "reusability needs a batch of at least 2 samples (the shuffled codes are another sample's)"
         )
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+    with torch.random.fork_rng(devices=[]):  # the CPU generator only, restored after
+        torch.default_generator.manual_seed(seed)
         noise = policy.model.sample_noise(actions.shape, "cpu").to(actions.device)
         time = policy.model.sample_time(actions.shape[0], "cpu").to(actions.device)
     x_t, u_t = flow_matching_target(actions, noise, time)

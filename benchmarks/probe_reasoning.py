@@ -1,0 +1,166 @@
+"""Does the action expert read the latent codes? A fast probe on the main job's Meta-World setting.
+
+Trains the main job's tiny CR in-process (its lerobot-train flags, `examples/metaworld_main.py`,
+parsed into LeRobot's TrainPipelineConfig; LeRobot's dataset, processors, optimizer and
+scheduler) and prints, every --every steps:
+- the student's and the teacher's flow-matching error on held-out expert episodes acting from
+  their own codes z, another sample's z and z = 0 (`reusability_losses`): shuffled / own > 1
+  means z is read;
+- the norm of each loss term's gradient on the thought modules (q_phi, p_psi, slot queries), the
+  VLM's layers and the expert's layers (before clipping);
+- the expert's attention share on the committed thought tokens, against the share they would
+  get if attention were uniform over the valid context.
+
+    MUJOCO_GL=egl python benchmarks/probe_reasoning.py [--steps 300 --every 100] \\
+        [-- --policy.wae_trains_thoughts=true ...]     # flags after -- override the training flags
+"""
+
+import argparse
+import os
+import sys
+from itertools import cycle
+from pathlib import Path
+
+import draccus
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+from metaworld_main import TASKS, train_flags
+
+HELD_OUT_SEED = 100_000  # as the ablation grid: other seeds than the training data's
+
+
+def gradient_norms(policy, losses: dict, weights: dict) -> dict[str, dict[str, float]]:
+    """‖∂(weight · term)/∂θ‖ per loss term and parameter group (before clipping)."""
+    model = policy.model
+    groups = {
+        "thoughts": list(model.thoughts.parameters()),
+        "vlm": list(model.vlm.layers.parameters()),
+        "expert": list(model.expert.layers.parameters()),
+    }
+    norms = {}
+    for name, loss in losses.items():
+        if not loss.requires_grad:
+            continue
+        norms[name] = {}
+        for group, params in groups.items():
+            params = [p for p in params if p.requires_grad]
+            grads = torch.autograd.grad(
+                weights[name] * loss.mean(), params, retain_graph=True, allow_unused=True
+            )
+            norms[name][group] = float(sum(g.pow(2).sum() for g in grads if g is not None) ** 0.5)
+    return norms
+
+
+@torch.no_grad()
+def thought_attention_share(policy, batch) -> tuple[float, float]:
+    """The expert's mean attention on the thought tokens (all layers, heads, action tokens) and
+    the share of the valid context they are (what uniform attention would give them)."""
+    model = policy.model
+    images, img_masks = policy._preprocess_images(batch)
+    tokens, masks = policy._language(batch)
+    context, thoughts = model.think(images, img_masks, tokens, masks, policy.active_thought_slots)
+    if thoughts is None:
+        return 0.0, 0.0
+    length, count = context.pad.shape[1], thoughts.code.shape[1]
+    weights = []
+    hooks = [
+        layer.self_attn.register_forward_hook(lambda module, args, out: weights.append(out[1]))
+        for layer in model.expert.layers
+    ]
+    try:
+        actions = policy.prepare_action(batch)
+        model.velocity(context, torch.randn_like(actions), torch.full((actions.shape[0],), 0.5))
+    finally:
+        for hook in hooks:
+            hook.remove()
+    share = torch.stack([w[..., length - count : length].sum(-1).float().mean() for w in weights]).mean()
+    uniform = count / context.pad.sum(dim=1).float().mean()
+    return float(share), float(uniform)
+
+
+def main():
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--out", default="outputs/probe")
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--every", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--expert-episodes", type=int, default=15, help="recorded per task, if absent")
+    args, overrides = parser.parse_known_args()
+    overrides = [flag for flag in overrides if flag != "--"]
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets.factory import make_dataset, resolve_delta_timestamps
+    from lerobot.optim.factory import make_optimizer_and_scheduler
+    from lerobot.policies import make_policy, make_pre_post_processors
+    from lerobot.utils.random_utils import set_seed
+    from record_metaworld import record
+
+    import lerobot_policy_cr  # noqa: F401  registers --policy.type=cr
+    from lerobot_policy_cr.reusability import consumers_of, reusability_losses
+
+    out = Path(args.out)
+    if not (out / "dataset" / "meta" / "info.json").exists():
+        record(out / "dataset", TASKS.split(","), args.expert_episodes)
+    if not (out / "held_out" / "meta" / "info.json").exists():
+        record(out / "held_out", TASKS.split(","), 3, seed=HELD_OUT_SEED, repo_id="local/held_out")
+    flags = train_flags(out / "dataset", out / "unused", args.steps, args.seed, save_freq=args.steps)
+    cfg = draccus.parse(TrainPipelineConfig, args=[*flags, *overrides])
+    cfg.validate()
+    set_seed(cfg.seed)
+    dataset = make_dataset(cfg)
+    policy = make_policy(cfg.policy, ds_meta=dataset.meta)
+    preprocessor, _ = make_pre_post_processors(cfg.policy, dataset_stats=dataset.meta.stats)
+    optimizer, scheduler = make_optimizer_and_scheduler(cfg, policy)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, drop_last=True)
+    held_out = LeRobotDataset(
+        "local/held_out",
+        root=out / "held_out",
+        delta_timestamps=resolve_delta_timestamps(cfg.policy, dataset.meta),
+    )
+    held_out_batch = preprocessor(
+        next(iter(torch.utils.data.DataLoader(held_out, batch_size=32, shuffle=True)))
+    )
+    print(
+        f"probe: {' '.join(overrides) or 'defaults'}; {args.steps} steps, batch {cfg.batch_size}", flush=True
+    )
+    for step, batch in zip(range(1, args.steps + 1), cycle(loader), strict=False):
+        policy.train()
+        losses, _ = policy.compute_losses(preprocessor(batch))
+        weights = policy.loss_weights()
+        measure = step == 1 or step % args.every == 0
+        norms = gradient_norms(policy, losses, weights) if measure and cfg.policy.use_thoughts else {}
+        loss = sum(weights[name] * term for name, term in losses.items()).mean()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer.grad_clip_norm)
+        optimizer.step()
+        if scheduler is not None:
+            scheduler.step()
+        optimizer.zero_grad()
+        policy.update()
+        if not measure or not cfg.policy.use_thoughts:
+            continue
+        policy.eval()
+        terms = "  ".join(f"{name} {term.mean().item():.4f}" for name, term in losses.items())
+        print(f"\nstep {step}: {terms}", flush=True)
+        for consumer in consumers_of(cfg.policy):
+            errors = reusability_losses(policy, held_out_batch, seed=0, consumer=consumer)
+            ratio = errors["shuffled"] / errors["student"]
+            print(
+                f"  {consumer:<7} own {errors['student']:.4f}  shuffled {errors['shuffled']:.4f}  "
+                f"zero {errors['zero']:.4f}  shuffled/own {ratio:.3f}"
+            )
+        for name, by_group in norms.items():
+            print(f"  grad {name:<8}" + "  ".join(f"{g} {n:.4f}" for g, n in by_group.items()))
+        share, uniform = thought_attention_share(policy, held_out_batch)
+        print(
+            f"  expert attention on thoughts {100 * share:.2f} % (uniform {100 * uniform:.2f} %)", flush=True
+        )
+
+
+if __name__ == "__main__":
+    main()
