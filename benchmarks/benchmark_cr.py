@@ -6,8 +6,8 @@
 
 Figures (median over --repeats after --warmup; on CPU the ratios are medians of ratios of
 models timed in the same round): `infer_s`, `predict_action_chunk` at batch 1
-with 3 cameras and 10 Euler steps; `train_s`, forward + backward + AdamW step (+ `update()` for
-CR), batch 4 on CPU / 8 on GPU; `peak_mib`, CUDA max_memory_allocated on GPU, the peak RSS
+with 3 cameras and 10 Euler steps; `train_s`, forward + backward + gradient clipping + AdamW step (+
+`update()` for CR), batch 4 on CPU / 8 on GPU; `peak_mib`, CUDA max_memory_allocated on GPU, the peak RSS
 of a fresh process doing the same training steps on CPU. Ratios are CR / π0.5.
 
 The π0.5 baseline is LeRobot's own code: `PI05Pytorch.forward` (its joint training pass) and
@@ -74,6 +74,13 @@ def cr_config(size: str, cameras: int = 3, horizon: int = 16, slots: int = 2, **
     return CRConfig(**settings)
 
 
+def clip_and_step(optimizer: torch.optim.Optimizer) -> None:
+    """What lerobot-train does after backward: clip the gradient norm to π0.5's 1.0, then step."""
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    torch.nn.utils.clip_grad_norm_(params, PI05Config.optimizer_grad_clip_norm)
+    optimizer.step()
+
+
 class Pi05Baseline:
     """π0.5's training pass and sampler (LeRobot's code) at the size of `config`."""
 
@@ -89,8 +96,9 @@ class Pi05Baseline:
             )
             self.model = PI05Pytorch(pi05)
         else:
-            π0 = {"use_thoughts": False, "use_chunk_causal_mask": False, "device": "cpu"}  # moved below
-            self.model = CRModel(CRConfig(**{**vars(config), **π0}))
+            # device: the model is moved below (the config cannot name "meta")
+            action_only = {"use_thoughts": False, "use_chunk_causal_mask": False, "device": "cpu"}
+            self.model = CRModel(CRConfig(**{**vars(config), **action_only}))
         if config.gradient_checkpointing:  # what PI05Policy does: π0.5's own switch, not CR's
             PI05Pytorch.gradient_checkpointing_enable(self.model)
         self.model.to(config.device)
@@ -102,7 +110,7 @@ class Pi05Baseline:
         time_ = self.model.sample_time(actions.shape[0], actions.device)
         losses = PI05Pytorch.forward(self.model, *inputs, actions, noise, time_)
         losses[..., :ACTION_DIM].mean().backward()
-        self.optimizer.step()
+        clip_and_step(self.optimizer)
         self.optimizer.zero_grad(set_to_none=True)
 
     @torch.no_grad()
@@ -125,7 +133,7 @@ class CRRunner:
         self.policy.train()
         loss, _ = self.policy(batch)
         loss.backward()
-        self.optimizer.step()
+        clip_and_step(self.optimizer)
         self.optimizer.zero_grad(set_to_none=True)
         self.policy.update()
 

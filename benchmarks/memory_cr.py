@@ -91,8 +91,7 @@ class LiveBytes(MetaItems):
 
 def build(model: str, size: str, recipe: str, meta: bool):
     """A runner whose `train_step` is one lerobot-train step, its AdamW foreach as on a GPU."""
-    config = cr_config(size, **RECIPES[recipe])
-    config.dtype = "bfloat16" if size == "full" else "float32"
+    config = cr_config(size, **RECIPES[recipe])  # bfloat16 at the π0.5 sizes, float32 below
     config.device = "meta" if meta else "cpu"
     with torch.device(config.device):
         runner = Pi05Baseline(config) if model == "pi05" else CRRunner(config)
@@ -102,18 +101,7 @@ def build(model: str, size: str, recipe: str, meta: bool):
         module.rng_state = torch.Generator().manual_seed(0).get_state()
     trained = [p for p in module.parameters() if p.requires_grad]
     runner.optimizer = torch.optim.AdamW(trained, lr=1e-5, foreach=True)
-    return runner, module, config, trained
-
-
-def clipped(runner, trained):
-    """The runner's step with LeRobot's gradient clipping before AdamW."""
-    step = runner.optimizer.step
-
-    def step_with_clip():
-        torch.nn.utils.clip_grad_norm_(trained, 1.0)
-        step()
-
-    runner.optimizer.step = step_with_clip
+    return runner, module, config
 
 
 def training_step(model: str, runner, config, batch_size: int):
@@ -132,8 +120,7 @@ def training_step(model: str, runner, config, batch_size: int):
 
 
 def measure(size: str, recipe: str, batch_size: int, model: str, meta: bool) -> dict:
-    runner, module, config, trained = build(model, size, recipe, meta)
-    clipped(runner, trained)
+    runner, module, config = build(model, size, recipe, meta)
     batch, train = training_step(model, runner, config, batch_size)
     with MetaItems():  # warm-up: AdamW state, CR's teacher
         train()

@@ -57,14 +57,15 @@ class EMA:
             for name, (target, _) in self.pairs.items()
             if target.dtype == torch.bfloat16
         }
+        plain = [pair for name, pair in self.pairs.items() if name not in self.residuals]
+        self._lerp_targets = [target for target, _ in plain]
+        self._lerp_sources = [source for _, source in plain]
 
     @torch.no_grad()
     def update(self, decay: float) -> None:
         weight = 1.0 - decay
-        plain = [pair for name, pair in self.pairs.items() if name not in self.residuals]
-        if plain:
-            targets, sources = zip(*plain, strict=True)
-            torch._foreach_lerp_(list(targets), list(sources), weight)
+        if self._lerp_targets:
+            torch._foreach_lerp_(self._lerp_targets, self._lerp_sources, weight)
         for name, residual in self.residuals.items():
             target, source = self.pairs[name]
             chunks = (t.view(-1).split(CHUNK) for t in (target, residual, source))

@@ -28,9 +28,6 @@ class KVCache:
         self.keys: list[list[Tensor]] = [[] for _ in range(num_layers)]
         self.values: list[list[Tensor]] = [[] for _ in range(num_layers)]
 
-    def get_seq_length(self) -> int:
-        return sum(segment.shape[-2] for segment in self.keys[0])
-
 
 class LayerKV:
     """What one layer's `GemmaAttention` receives as `past_key_values` for one pass: `update`

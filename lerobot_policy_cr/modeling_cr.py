@@ -72,7 +72,8 @@ def suffix_attention_mask(context_pad: Tensor, suffix_pad: Tensor, suffix_att: T
 
 @dataclass
 class Context:
-    """What the action expert attends to: the VLM's KV cache (`kv_cache.py`) and which of its entries are valid.
+    """What the action expert attends to: the VLM's KV cache (`kv_cache.py`) and which of its
+    entries are valid.
 
     `pad` (B, L) grows by one True column per committed thought; the next position id of a
     sample is its number of valid entries.
@@ -465,14 +466,12 @@ class CRPolicy(PI05Policy):
         velocity, thoughts = self.model(images, img_masks, tokens, masks, x_t, time, num_slots)
         losses = {"fm": masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)}
         zero = torch.zeros_like(losses["fm"])
-        if self.config.wae_enabled:
-            tau, code, tau_hat = (None,) * 3 if thoughts is None else self._wae_inputs(thoughts)
-            losses["wae_rec"] = zero if thoughts is None else reconstruction_loss(tau, tau_hat)
-            losses["mmd"] = (
-                zero
-                if thoughts is None
-                else global_imq_mmd(code.flatten(0, 1), prior, self.config.imq_scales).expand_as(zero)
-            )
+        if self.config.wae_enabled and thoughts is None:
+            losses["wae_rec"] = losses["mmd"] = zero
+        elif self.config.wae_enabled:
+            tau, code, tau_hat = self._wae_inputs(thoughts)
+            losses["wae_rec"] = reconstruction_loss(tau, tau_hat)
+            losses["mmd"] = global_imq_mmd(code.flatten(0, 1), prior, self.config.imq_scales).expand_as(zero)
         if self.config.verification_enabled:
             self._ensure_teacher()
             losses["verify"] = (

@@ -49,7 +49,8 @@ def test_sequential_cached_thoughts_equal_a_cache_free_recomputation(grad):
     assert thoughts.tau.shape == (2, 3, 64) and thoughts.code.shape == (2, 3, 128)
     assert torch.allclose(thoughts.tau, tau, atol=1e-5)
     assert torch.allclose(thoughts.tau_hat, tau_hat, atol=1e-5)
-    assert context.cache.get_seq_length() == context.pad.shape[1] == tau.shape[1] + inputs[3].shape[1] + 2 * 4
+    cached = sum(segment.shape[-2] for segment in context.cache.keys[0])
+    assert cached == context.pad.shape[1] == tau.shape[1] + inputs[3].shape[1] + 2 * 4
 
 
 def test_cached_action_expert_equals_joint_attention_over_prefix_thoughts_and_actions():
