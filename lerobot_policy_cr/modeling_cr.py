@@ -483,7 +483,11 @@ class CRPolicy(PI05Policy):
 
     def _wae_inputs(self, thoughts: Thoughts) -> tuple[Tensor, Tensor, Tensor]:
         """(tau, z, tau_hat) for L_wae: the committed thoughts, or with `wae_trains_thoughts=false`
-        the same values recomputed from sg(tau), so that L_wae trains only q_phi and p_psi."""
+        (the default) the same values recomputed from sg(tau), so that
+
+            L_wae = lambda_rec ||sg(tau) - p_psi(q_phi(sg(tau)))||^2 + lambda_mmd MMD(q_phi(sg(tau)), N(0, I))
+
+        trains only q_phi and p_psi. tau, tau_hat (B, N, D); z (B, N, d_z)."""
         if self.config.wae_trains_thoughts:
             return thoughts.tau, thoughts.code, thoughts.tau_hat
         tau = thoughts.tau.detach()
