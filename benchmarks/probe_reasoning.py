@@ -9,7 +9,10 @@ scheduler) and prints, every --every steps:
 - the norm of each loss term's gradient on the thought modules (q_phi, p_psi, slot queries), the
   VLM's layers and the expert's layers (before clipping);
 - the expert's attention share on the committed thought tokens, against the share they would
-  get if attention were uniform over the valid context.
+  get if attention were uniform over the valid context;
+- how much of the thoughts' sample-to-sample variation the interface keeps: the spread of tau
+  and tau_hat across the batch, and R^2 = 1 - E||tau - tau_hat||^2 / E||tau - mean_batch(tau)||^2
+  (R^2 <= 0: tau_hat carries no more about the sample than the batch mean of tau).
 
     MUJOCO_GL=egl python benchmarks/probe_reasoning.py [--steps 300 --every 100] \\
         [-- --policy.wae_trains_thoughts=true ...]     # flags after -- override the training flags
@@ -61,7 +64,7 @@ def thought_attention_share(policy, batch) -> tuple[float, float]:
     tokens, masks = policy._language(batch)
     context, thoughts = model.think(images, img_masks, tokens, masks, policy.active_thought_slots)
     if thoughts is None:
-        return 0.0, 0.0
+        return 0.0, 0.0, {}
     length, count = context.pad.shape[1], thoughts.code.shape[1]
     weights = []
     hooks = [
@@ -76,7 +79,19 @@ def thought_attention_share(policy, batch) -> tuple[float, float]:
             hook.remove()
     share = torch.stack([w[..., length - count : length].sum(-1).float().mean() for w in weights]).mean()
     uniform = count / context.pad.sum(dim=1).float().mean()
-    return float(share), float(uniform)
+    return float(share), float(uniform), interface_fidelity(thoughts)
+
+
+def interface_fidelity(thoughts) -> dict[str, float]:
+    """Across-batch spread (RMS of x - mean_batch(x)) of tau and tau_hat (B, N, D), and
+    R^2 = 1 - E||tau - tau_hat||^2 / E||tau - mean_batch(tau)||^2."""
+    tau, tau_hat = thoughts.tau.float(), thoughts.tau_hat.float()
+    spread = tau - tau.mean(0, keepdim=True)
+    return {
+        "tau_spread": float(spread.pow(2).mean().sqrt()),
+        "tau_hat_spread": float((tau_hat - tau_hat.mean(0, keepdim=True)).pow(2).mean().sqrt()),
+        "r2": float(1 - (tau - tau_hat).pow(2).mean() / spread.pow(2).mean()),
+    }
 
 
 def main():
@@ -156,9 +171,12 @@ def main():
             )
         for name, by_group in norms.items():
             print(f"  grad {name:<8}" + "  ".join(f"{g} {n:.4f}" for g, n in by_group.items()))
-        share, uniform = thought_attention_share(policy, held_out_batch)
+        share, uniform, fidelity = thought_attention_share(policy, held_out_batch)
+        print(f"  expert attention on thoughts {100 * share:.2f} % (uniform {100 * uniform:.2f} %)")
         print(
-            f"  expert attention on thoughts {100 * share:.2f} % (uniform {100 * uniform:.2f} %)", flush=True
+            f"  across-batch spread tau {fidelity['tau_spread']:.4f}  tau_hat {fidelity['tau_hat_spread']:.4f}"
+            f"  R^2(tau_hat, tau) {fidelity['r2']:.3f}",
+            flush=True,
         )
 
 

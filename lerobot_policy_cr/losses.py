@@ -77,23 +77,24 @@ def imq_mmd(z: Tensor, prior: Tensor, scales: tuple[float, ...]) -> Tensor:
     return k_zz + k_pp - 2.0 * k_zp
 
 
-def gather_from_all_ranks(x: Tensor) -> Tensor:
-    """Concatenate x (n_r, ...) of every rank along dim 0, keeping autograd (identity when not distributed).
+def gather_from_all_ranks(x: Tensor) -> tuple[Tensor, slice]:
+    """Concatenate x (n_r, ...) of every rank along dim 0, without autograd; returns the
+    concatenation (sum_r n_r, ...) and the rows of this rank in it.
 
     Ranks may hold different n_r (a short last batch): they are padded to the largest for the
-    collective and trimmed after. The backward sums each rank's gradient into its own rows, so
-    with DDP's gradient averaging every rank receives d(global loss)/d(its codes).
+    collective and trimmed after. Both collectives run in the forward pass: nothing is
+    communicated in the backward, where DDP's gradient all-reduces run.
     """
-    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-        return x
-    from torch.distributed.nn.functional import all_gather
-
     sizes = [torch.zeros((), dtype=torch.long, device=x.device) for _ in range(dist.get_world_size())]
     dist.all_gather(sizes, torch.tensor(x.shape[0], device=x.device))
-    largest = int(max(sizes))
-    padded = torch.cat([x, x.new_zeros(largest - x.shape[0], *x.shape[1:])])
-    gathered = all_gather(padded)
-    return torch.cat([part[: int(n)] for part, n in zip(gathered, sizes, strict=True)])
+    sizes = [int(n) for n in sizes]
+    padded = torch.cat([x.detach(), x.new_zeros(max(sizes) - x.shape[0], *x.shape[1:])])
+    parts = [torch.empty_like(padded) for _ in sizes]
+    dist.all_gather(parts, padded)
+    start = sum(sizes[: dist.get_rank()])
+    return torch.cat([part[:n] for part, n in zip(parts, sizes, strict=True)]), slice(
+        start, start + x.shape[0]
+    )
 
 
 def global_imq_mmd(z: Tensor, prior: Tensor, scales: tuple[float, ...]) -> Tensor:
@@ -102,8 +103,19 @@ def global_imq_mmd(z: Tensor, prior: Tensor, scales: tuple[float, ...]) -> Tenso
     Each rank brings its codes z and as many prior samples (n, d_z) ~ N(0, I); codes and
     samples of all ranks are gathered before the kernel sums, so the loss is that of the
     concatenated batch. Returns a scalar, the same on every rank (0 for a global batch of 1).
+
+    Gradient: the gathered copies carry no autograd, so on each rank only its own rows of the
+    global batch do; d MMD / d z_i is still the global one (the other rows enter as constants).
+    DDP averages parameter gradients over the W ranks, so the gradient is scaled by W,
+    W * MMD - (W - 1) * sg(MMD) (value MMD, gradient W * dMMD), and the average is exactly the
+    gradient of the global MMD.
     """
-    z, prior = gather_from_all_ranks(z), gather_from_all_ranks(prior)
-    if z.shape[0] < 2:
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return imq_mmd(z, prior, scales) if z.shape[0] >= 2 else z.sum() * 0.0
+    both, mine = gather_from_all_ranks(torch.cat([z, prior], dim=-1))
+    codes = torch.cat([both[: mine.start, : z.shape[1]], z, both[mine.stop :, : z.shape[1]]])
+    if codes.shape[0] < 2:
         return z.sum() * 0.0
-    return imq_mmd(z, prior, scales)
+    mmd = imq_mmd(codes, both[:, z.shape[1] :], scales)
+    world = dist.get_world_size()
+    return world * mmd - (world - 1) * mmd.detach()

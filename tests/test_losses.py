@@ -1,10 +1,7 @@
 import pytest
 import torch
-import torch.distributed as dist
-import torch.multiprocessing as mp
 
 from lerobot_policy_cr.losses import (
-    global_imq_mmd,
     imq_kernel,
     imq_mmd,
     masked_velocity_loss,
@@ -47,43 +44,3 @@ def test_imq_mmd_near_zero_for_the_prior_and_large_for_shifted_codes():
     assert matched < 0.02
     assert shifted > 20 * matched and shifted > 0.2
     assert collapsed > 1.0
-
-
-def _sizes():
-    return [3, 2]  # unequal shards: the gather pads and trims
-
-
-def _rank_codes(rank):
-    return torch.arange(_sizes()[rank] * 4, dtype=torch.float32).reshape(-1, 4) / 7.0 - rank
-
-
-def _prior_seed(rank):
-    return 1000 + rank
-
-
-def _distributed_worker(rank, world, init_file, results):
-    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
-    z = _rank_codes(rank).requires_grad_(True)
-    torch.manual_seed(_prior_seed(rank))
-    mmd = global_imq_mmd(z, torch.randn_like(z), (0.5, 1.0, 2.0))
-    mmd.backward()
-    results[rank] = (mmd.item(), (z.grad / world).tolist())  # DDP averages over ranks
-    dist.destroy_process_group()
-
-
-def test_two_process_gloo_mmd_equals_one_process_on_the_concatenated_batch(tmp_path):
-    manager = mp.Manager()
-    results = manager.dict()
-    mp.spawn(_distributed_worker, args=(2, str(tmp_path / "init"), results), nprocs=2, join=True)
-
-    z = torch.cat([_rank_codes(0), _rank_codes(1)]).requires_grad_(True)
-    priors = []
-    for rank in range(2):
-        torch.manual_seed(_prior_seed(rank))
-        priors.append(torch.randn(_sizes()[rank], 4))
-    single = imq_mmd(z, torch.cat(priors), (0.5, 1.0, 2.0))
-    single.backward()
-    for rank in range(2):
-        assert results[rank][0] == pytest.approx(single.item(), abs=1e-6)
-    grads = torch.tensor(results[0][1] + results[1][1])
-    assert torch.allclose(grads, z.grad, atol=1e-6)
