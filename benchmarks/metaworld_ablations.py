@@ -38,6 +38,9 @@ VARIANTS = {
     # not an ablation: L_wae's gradient reaching the thoughts (the paper's objective read literally,
     # the default before issue 13). Rows labelled "... (wae into tau)" were trained that way.
     "wae_into_tau": ["--policy.wae_trains_thoughts=true"],
+    # not an ablation: issue 13's candidate, the action expert attending to the committed
+    # thoughts only (the observation reaches it through the reasoning prefix).
+    "thoughts_only_expert": ["--policy.expert_reads_prefix=false"],
 }
 PERTURBATIONS = ("none", "position", "object", "semantic", "task")
 SEEDS = (1, 2, 3)

@@ -57,6 +57,16 @@ class CRConfig(PI05Config):
     ema_decay: float = 0.994
     # Active slots grow over [start, end): see `active_thought_slots`.
     thought_curriculum_steps: tuple[int, int] = (0, 2000)
+    # What the action expert attends to. True (π0.5's expert): the observation prefix (images,
+    # language, state) and the committed thoughts tau_hat. False: the committed thoughts only, so
+    # the observation reaches the actions only through the decoded reasoning prefix (paper,
+    # "Abstraction alignment and interface dependence": "action generation must consume the
+    # decoded reasoning prefix itself rather than a private shortcut"); the thought tokens'
+    # cached keys and values still see the prefix, layer by layer. Probe
+    # (benchmarks/results/probe_reasoning.md, seed 2, 500 steps): with True the expert ignores z
+    # (shuffled/own error 0.988 student, 0.995 teacher), with False it reads it (1.129 student,
+    # 1.140 teacher) at a slightly worse own-z error (0.2585 against 0.2399).
+    expert_reads_prefix: bool = True
 
     # Ablations (paper, appendix "Ablation definitions"); all on is the full model.
     use_gaussian_latent: bool = True
@@ -122,6 +132,12 @@ class CRConfig(PI05Config):
             raise ValueError(
                 f"policy.thought_curriculum_steps={self.thought_curriculum_steps} must be (start, end) "
                 "with 0 <= start <= end"
+            )
+        if not self.expert_reads_prefix and not (self.use_thoughts and start == 0):
+            raise ValueError(
+                "policy.expert_reads_prefix=false leaves the action expert only the committed thoughts: "
+                "it needs policy.use_thoughts=true and a thought curriculum that starts at step 0 "
+                f"(policy.thought_curriculum_steps=[0,{end}]), or set policy.expert_reads_prefix=true"
             )
         small = self.paligemma_variant in SMALL_VARIANTS
         if self.tokenizer_name is None:

@@ -87,12 +87,20 @@ class Context:
     """What the action expert attends to: the VLM's KV cache (`kv_cache.py`) and which of its
     entries are valid.
 
-    `pad` (B, L) grows by one True column per committed thought; the next position id of a
-    sample is its number of valid entries.
+    `pad` (B, L) grows by one True column per committed thought after the `prefix_length`
+    columns of the observation prefix; the next position id of a sample is its number of valid
+    entries.
     """
 
     cache: KVCache
     pad: Tensor
+    prefix_length: int
+
+    def thoughts_only(self) -> Tensor:
+        """`pad` with the observation prefix's columns masked: the committed thoughts, (B, L)."""
+        seen = self.pad.clone()
+        seen[:, : self.prefix_length] = False
+        return seen
 
     @property
     def next_position(self) -> Tensor:
@@ -214,7 +222,8 @@ class CRModel(PI05Pytorch):
         cache = KVCache(len(self.vlm.layers))
         mask, positions = make_att_2d_masks(pad, att), torch.cumsum(pad, dim=1) - 1
         hidden = self.gemma_pass(self.vlm, embs, mask, positions, cache, commit=length)
-        return Context(cache=cache, pad=pad[:, :length]), None if query is None else hidden[:, -1:]
+        context = Context(cache=cache, pad=pad[:, :length], prefix_length=length)
+        return context, None if query is None else hidden[:, -1:]
 
     def _append(self, context: Context, embeds: Tensor, read_last: bool) -> Tensor:
         """New tokens (B, m, D) after the context at the next positions, each its own attention
@@ -290,9 +299,11 @@ class CRModel(PI05Pytorch):
         return self.velocity(context, x_t, time)
 
     def velocity(self, context: Context, x_t: Tensor, time: Tensor) -> Tensor:
-        """v(o, x, x_t, t; tau_hat): the action expert over the cached context, (B, H, max_action_dim)."""
+        """v(o, x, x_t, t; tau_hat): the action expert over the cached context, (B, H, max_action_dim);
+        over the committed thoughts only with `expert_reads_prefix=false`."""
         suffix_embs, suffix_pad, suffix_att, adarms_cond = self.embed_suffix(x_t, time)
-        mask = suffix_attention_mask(context.pad, suffix_pad, suffix_att)
+        seen = context.pad if self.config.expert_reads_prefix else context.thoughts_only()
+        mask = suffix_attention_mask(seen, suffix_pad, suffix_att)
         position_ids = context.next_position + torch.cumsum(suffix_pad, dim=1) - 1
         suffix_out = self.gemma_pass(
             self.expert, suffix_embs, mask, position_ids, context.cache, commit=0, adarms_cond=adarms_cond

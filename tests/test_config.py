@@ -46,6 +46,11 @@ def test_tiny_size_defaults_to_packaged_tokenizer():
         (dict(num_thought_slots=0), "use_thoughts=false"),
         (dict(dtype="float16"), "policy.dtype"),
         (dict(compile_model=True), "compile_model=true is not supported"),
+        (
+            dict(expert_reads_prefix=False, use_thoughts=False),
+            "expert_reads_prefix=false.*use_thoughts=true",
+        ),
+        (dict(expert_reads_prefix=False, thought_curriculum_steps=(10, 20)), r"starts at step 0 .*\[0,20\]"),
     ],
 )
 def test_bad_config_is_a_clear_error(overrides, message):

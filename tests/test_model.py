@@ -79,6 +79,24 @@ def test_cached_action_expert_equals_joint_attention_over_prefix_thoughts_and_ac
     assert torch.allclose(cached, joint, atol=1e-5)
 
 
+@pytest.mark.parametrize("reads_prefix", [True, False])
+def test_the_expert_reads_the_prefix_only_when_asked(reads_prefix):
+    """With expert_reads_prefix=false the field depends on the cache only through the committed
+    thoughts: replacing the prefix's cached keys and values changes nothing."""
+    policy = make_policy(expert_reads_prefix=reads_prefix)
+    model = policy.model
+    inputs = model_inputs(policy, tiny_batch(policy.config))
+    x_t, time = torch.randn(2, 16, 32), torch.tensor([0.3, 0.9])
+    with torch.no_grad():
+        context, _ = model.think(*inputs, 2)
+        before = model.velocity(context, x_t, time)
+        for layer in range(len(context.cache.keys)):  # segment 0 is the prefix's
+            context.cache.keys[layer][0] = torch.randn_like(context.cache.keys[layer][0])
+            context.cache.values[layer][0] = torch.randn_like(context.cache.values[layer][0])
+        after = model.velocity(context, x_t, time)
+    assert torch.equal(before, after) != reads_prefix
+
+
 def test_thought_causality():
     policy = make_policy()
     model = policy.model
