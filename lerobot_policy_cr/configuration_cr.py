@@ -65,7 +65,10 @@ class CRConfig(PI05Config):
     # cached keys and values still see the prefix, layer by layer. Probe
     # (benchmarks/results/probe_reasoning.md, seed 2, 500 steps): with True the expert ignores z
     # (shuffled/own error 0.988 student, 0.995 teacher), with False it reads it (1.129 student,
-    # 1.140 teacher) at a slightly worse own-z error (0.2585 against 0.2399).
+    # 1.140 teacher) at a slightly worse own-z error (0.2585 against 0.2399). Meta-World grid
+    # (seeds 1-2, variant `thoughts_only_expert`): z read at both seeds (shuffled/own 5.2 and 1.4)
+    # but 39.2 % success in distribution against 67.2 % with True, 5.0 % against 6.1 % under
+    # `position`: True stays the default.
     expert_reads_prefix: bool = True
 
     # Ablations (paper, appendix "Ablation definitions"); all on is the full model.
