@@ -12,6 +12,13 @@ def make_policy(**overrides) -> CRPolicy:
     return CRPolicy(tiny_config(**overrides))
 
 
+def expert_inputs(**overrides):
+    """A tiny model, its prefix inputs for the tiny batch, and x_t (2, H, 32), t (2,) for the expert."""
+    policy = make_policy(**overrides)
+    inputs = model_inputs(policy, tiny_batch(policy.config))
+    return policy.model, inputs, torch.randn(2, 16, 32), torch.tensor([0.3, 0.9])
+
+
 def cache_free_thoughts(model, inputs, num_slots):
     """Reference: slot i recomputed from scratch over [prefix, tau_hat_<i, query_i] in one pass."""
     embs, pad, att = model.embed_prefix(*inputs)
@@ -56,10 +63,7 @@ def test_sequential_cached_thoughts_equal_a_cache_free_recomputation(grad):
 def test_cached_action_expert_equals_joint_attention_over_prefix_thoughts_and_actions():
     """The expert over the cache computes what π0.5's joint (training) pass computes over the
     whole sequence [prefix, committed thoughts, actions] with the CR mask."""
-    policy = make_policy()
-    model = policy.model
-    inputs = model_inputs(policy, tiny_batch(policy.config))
-    x_t, time = torch.randn(2, 16, 32), torch.tensor([0.3, 0.9])
+    model, inputs, x_t, time = expert_inputs()
     with torch.no_grad():
         context, thoughts = model.think(*inputs, 2)
         cached = model.velocity(context, x_t, time)
@@ -83,10 +87,7 @@ def test_cached_action_expert_equals_joint_attention_over_prefix_thoughts_and_ac
 def test_the_expert_reads_the_prefix_only_when_asked(reads_prefix):
     """With expert_reads_prefix=false the field depends on the cache only through the committed
     thoughts: replacing the prefix's cached keys and values changes nothing."""
-    policy = make_policy(expert_reads_prefix=reads_prefix)
-    model = policy.model
-    inputs = model_inputs(policy, tiny_batch(policy.config))
-    x_t, time = torch.randn(2, 16, 32), torch.tensor([0.3, 0.9])
+    model, inputs, x_t, time = expert_inputs(expert_reads_prefix=reads_prefix)
     with torch.no_grad():
         context, _ = model.think(*inputs, 2)
         before = model.velocity(context, x_t, time)
