@@ -41,6 +41,8 @@ VARIANTS = {
     # not an ablation: issue 13's candidate, the action expert attending to the committed
     # thoughts only (the observation reaches it through the reasoning prefix).
     "thoughts_only_expert": ["--policy.expert_reads_prefix=false"],
+    # not an ablation: issue 13's candidate, q_phi and p_psi starting near the identity.
+    "near_identity_wae": ["--policy.wae_near_identity_init=true"],
 }
 PERTURBATIONS = ("none", "position", "object", "semantic", "task")
 SEEDS = (1, 2, 3)

@@ -15,7 +15,10 @@ scheduler) and prints, every --every steps:
   (R^2 <= 0: tau_hat carries no more about the sample than the batch mean of tau).
 
     MUJOCO_GL=egl python benchmarks/probe_reasoning.py [--steps 300 --every 100] \\
+        [--hypothesis near_identity_wae] \\
         [-- --policy.wae_trains_thoughts=true ...]     # flags after -- override the training flags
+
+`--hypothesis` tests one of issue 13's hypotheses that no config field expresses (HYPOTHESES).
 """
 
 import argparse
@@ -53,6 +56,47 @@ def gradient_norms(policy, losses: dict, weights: dict) -> dict[str, dict[str, f
             )
             norms[name][group] = float(sum(g.pow(2).sum() for g in grads if g is not None) ** 0.5)
     return norms
+
+
+@torch.no_grad()
+def near_identity_wae(policy, margin: float = 4.0) -> None:
+    """Start p_psi(q_phi(tau)) ~ tau (needs d_z >= D: the tiny size, not pi0.5's D = 2048 > 128).
+
+    Each MLP is Linear(I, +margin) -> GELU -> Linear(I, -margin), GELU(x + m) ~ x + m for |x| << m;
+    the encoder writes tau into the first D code dims (the rest start at 0), the decoder reads
+    them back. Tests "the expert learns to use the prefix before reconstruction converges".
+    """
+    encoder, decoder = policy.model.thoughts.encoder, policy.model.thoughts.decoder
+    width, latent = encoder[0].in_features, encoder[2].out_features
+    if latent < width:
+        raise SystemExit(f"near_identity_wae needs latent_dim >= width, got {latent} < {width}")
+    for first, last in ((encoder[0], encoder[2]), (decoder[0], decoder[2])):
+        for layer in (first, last):
+            layer.weight.zero_()
+            layer.bias.zero_()
+            layer.weight[: min(layer.weight.shape), : min(layer.weight.shape)] = torch.eye(
+                min(layer.weight.shape)
+            )
+        first.bias[:width] = margin
+        last.bias[:width] = -margin
+
+
+def clip_per_term(policy, losses: dict, weights: dict, max_norm: float) -> None:
+    """Gradient of sum_k clip(grad(w_k L_k), max_norm) into .grad: each term's gradient clipped on
+    its own (in place of clipping the sum), so no term decides the step by its size alone."""
+    params = [p for p in policy.parameters() if p.requires_grad]
+    for name, loss in losses.items():
+        if not loss.requires_grad:
+            continue
+        grads = torch.autograd.grad(weights[name] * loss.mean(), params, retain_graph=True, allow_unused=True)
+        norm = float(sum(g.pow(2).sum() for g in grads if g is not None) ** 0.5)
+        scale = min(1.0, max_norm / (norm + 1e-6))
+        for param, grad in zip(params, grads, strict=True):
+            if grad is not None:
+                param.grad = scale * grad if param.grad is None else param.grad + scale * grad
+
+
+HYPOTHESES = ("near_identity_wae", "clip_per_term")
 
 
 @torch.no_grad()
@@ -103,6 +147,7 @@ def main():
     parser.add_argument("--every", type=int, default=100)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--expert-episodes", type=int, default=15, help="recorded per task, if absent")
+    parser.add_argument("--hypothesis", choices=HYPOTHESES, help="one of issue 13's, see its function")
     args, overrides = parser.parse_known_args()
     overrides = [flag for flag in overrides if flag != "--"]
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -130,6 +175,8 @@ def main():
     dataset = make_dataset(cfg)
     policy = make_policy(cfg.policy, ds_meta=dataset.meta)
     preprocessor, _ = make_pre_post_processors(cfg.policy, dataset_stats=dataset.meta.stats)
+    if args.hypothesis == "near_identity_wae":
+        near_identity_wae(policy)
     optimizer, scheduler = make_optimizer_and_scheduler(cfg, policy)
     loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, drop_last=True)
     held_out = LeRobotDataset(
@@ -141,7 +188,10 @@ def main():
         next(iter(torch.utils.data.DataLoader(held_out, batch_size=32, shuffle=True)))
     )
     print(
-        f"probe: {' '.join(overrides) or 'defaults'}; {args.steps} steps, batch {cfg.batch_size}", flush=True
+        f"probe: {' '.join(overrides) or 'defaults'}"
+        f"{f', hypothesis {args.hypothesis}' if args.hypothesis else ''}; {args.steps} steps, "
+        f"batch {cfg.batch_size}",
+        flush=True,
     )
     for step, batch in zip(range(1, args.steps + 1), cycle(loader), strict=False):
         policy.train()
@@ -149,9 +199,12 @@ def main():
         weights = policy.loss_weights()
         measure = step == 1 or step % args.every == 0
         norms = gradient_norms(policy, losses, weights) if measure and cfg.policy.use_thoughts else {}
-        loss = sum(weights[name] * term for name, term in losses.items()).mean()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer.grad_clip_norm)
+        if args.hypothesis == "clip_per_term":
+            clip_per_term(policy, losses, weights, cfg.optimizer.grad_clip_norm)
+        else:
+            loss = sum(weights[name] * term for name, term in losses.items()).mean()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer.grad_clip_norm)
         optimizer.step()
         if scheduler is not None:
             scheduler.step()

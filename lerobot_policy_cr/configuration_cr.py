@@ -53,6 +53,11 @@ class CRConfig(PI05Config):
     # in distribution 67.2 ± 7.5 % (False) against 33.3 ± 1.7 % (True) and 54.4 ± 8.4 % for
     # use_thoughts=false; under `position` 6.1 % for all three.
     wae_trains_thoughts: bool = False
+    # How q_phi and p_psi start. False: PyTorch's default Linear init, which makes tau_hat nearly
+    # constant at first (its sample-dependent RMS 0.023 against tau's 0.60), so the expert learns
+    # to act from the observation prefix before the interface carries anything.
+    # True: p_psi(q_phi(tau)) ~ P^T P tau (`ThoughtInterface.start_near_identity`).
+    wae_near_identity_init: bool = False
     verify_weight: float = 0.1
     ema_decay: float = 0.994
     # Active slots grow over [start, end): see `active_thought_slots`.

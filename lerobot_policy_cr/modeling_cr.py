@@ -154,6 +154,7 @@ class CRModel(PI05Pytorch):
                 gemma_config(config.paligemma_variant).width,
                 config.latent_dim,
                 gaussian_latent=config.use_gaussian_latent,
+                near_identity=config.wae_near_identity_init,
             )
         self.register_buffer(
             "_suffix_block_starts",

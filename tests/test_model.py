@@ -4,6 +4,7 @@ from torch import Tensor
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 
 from lerobot_policy_cr.modeling_cr import CRPolicy
+from lerobot_policy_cr.thoughts import ThoughtInterface
 from tiny import ACTION_DIM, model_inputs, tiny_batch, tiny_config
 
 
@@ -439,3 +440,21 @@ def test_wae_terms_reach_the_thoughts_only_when_asked(trains_thoughts):
         assert thoughts.slot_queries.grad.abs().sum() > 0 and vlm_grad.abs().sum() > 0
     else:
         assert thoughts.slot_queries.grad is None and vlm_grad is None
+
+
+@pytest.mark.parametrize(("width", "latent_dim"), [(64, 128), (256, 32)])
+def test_near_identity_init_starts_the_interface_as_a_projection(width, latent_dim):
+    """`wae_near_identity_init`: p_psi(q_phi(tau)) = P^T P tau at init up to the GELU's error, the
+    identity when d_z >= D and an orthogonal projection of rank d_z otherwise; the default init
+    passes almost none of tau's sample-to-sample variation."""
+    torch.manual_seed(0)
+    tau = torch.randn(512, width)
+    near = ThoughtInterface(1, width, latent_dim, gaussian_latent=True, near_identity=True)
+    kept = near.decode(near.encode(tau))
+    projection = near.decoder[0].weight @ near.encoder[2].weight  # P^T P
+    assert torch.allclose(projection @ projection, projection, atol=1e-5)
+    assert torch.trace(projection).round() == min(width, latent_dim)
+    assert (kept - tau @ projection.T).pow(2).mean() < 1e-3 * tau.pow(2).mean()
+    default = ThoughtInterface(1, width, latent_dim, gaussian_latent=True)
+    varied = default.decode(default.encode(tau))
+    assert (varied - varied.mean(0)).pow(2).mean() < 0.05 * tau.var(0).mean()
