@@ -41,8 +41,9 @@ VARIANTS = {
     # not an ablation: issue 13's candidate, the action expert attending to the committed
     # thoughts only (the observation reaches it through the reasoning prefix).
     "thoughts_only_expert": ["--policy.expert_reads_prefix=false"],
-    # not an ablation: issue 13's candidate, q_phi and p_psi starting near the identity.
-    "near_identity_wae": ["--policy.wae_near_identity_init=true"],
+    # not an ablation: PyTorch's init of q_phi and p_psi (the default before issue 13's fix).
+    # Rows labelled "... (random wae init)" were trained that way too.
+    "random_wae_init": ["--policy.wae_near_identity_init=false"],
 }
 PERTURBATIONS = ("none", "position", "object", "semantic", "task")
 SEEDS = (1, 2, 3)

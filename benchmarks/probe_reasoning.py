@@ -15,7 +15,7 @@ scheduler) and prints, every --every steps:
   (R^2 <= 0: tau_hat carries no more about the sample than the batch mean of tau).
 
     MUJOCO_GL=egl python benchmarks/probe_reasoning.py [--steps 300 --every 100] \\
-        [--hypothesis near_identity_wae] \\
+        [--hypothesis clip_per_term] \\
         [-- --policy.wae_trains_thoughts=true ...]     # flags after -- override the training flags
 
 `--hypothesis` tests one of issue 13's hypotheses that no config field expresses (HYPOTHESES).
@@ -58,29 +58,6 @@ def gradient_norms(policy, losses: dict, weights: dict) -> dict[str, dict[str, f
     return norms
 
 
-@torch.no_grad()
-def near_identity_wae(policy, margin: float = 4.0) -> None:
-    """Start p_psi(q_phi(tau)) ~ tau (needs d_z >= D: the tiny size, not pi0.5's D = 2048 > 128).
-
-    Each MLP is Linear(I, +margin) -> GELU -> Linear(I, -margin), GELU(x + m) ~ x + m for |x| << m;
-    the encoder writes tau into the first D code dims (the rest start at 0), the decoder reads
-    them back. Tests "the expert learns to use the prefix before reconstruction converges".
-    """
-    encoder, decoder = policy.model.thoughts.encoder, policy.model.thoughts.decoder
-    width, latent = encoder[0].in_features, encoder[2].out_features
-    if latent < width:
-        raise SystemExit(f"near_identity_wae needs latent_dim >= width, got {latent} < {width}")
-    for first, last in ((encoder[0], encoder[2]), (decoder[0], decoder[2])):
-        for layer in (first, last):
-            layer.weight.zero_()
-            layer.bias.zero_()
-            layer.weight[: min(layer.weight.shape), : min(layer.weight.shape)] = torch.eye(
-                min(layer.weight.shape)
-            )
-        first.bias[:width] = margin
-        last.bias[:width] = -margin
-
-
 def clip_per_term(policy, losses: dict, weights: dict, max_norm: float) -> None:
     """Gradient of sum_k clip(grad(w_k L_k), max_norm) into .grad: each term's gradient clipped on
     its own (in place of clipping the sum), so no term decides the step by its size alone."""
@@ -96,7 +73,7 @@ def clip_per_term(policy, losses: dict, weights: dict, max_norm: float) -> None:
                 param.grad = scale * grad if param.grad is None else param.grad + scale * grad
 
 
-HYPOTHESES = ("near_identity_wae", "clip_per_term")
+HYPOTHESES = ("clip_per_term",)
 
 
 @torch.no_grad()
@@ -175,8 +152,6 @@ def main():
     dataset = make_dataset(cfg)
     policy = make_policy(cfg.policy, ds_meta=dataset.meta)
     preprocessor, _ = make_pre_post_processors(cfg.policy, dataset_stats=dataset.meta.stats)
-    if args.hypothesis == "near_identity_wae":
-        near_identity_wae(policy)
     optimizer, scheduler = make_optimizer_and_scheduler(cfg, policy)
     loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, drop_last=True)
     held_out = LeRobotDataset(

@@ -49,15 +49,20 @@ class CRConfig(PI05Config):
     # the same value, but it trains only q_phi and p_psi, as a WAE trains on its data; tau learns
     # from L_fm and L_verify through the committed tau_hat = p_psi(q_phi(tau)) and the codes z.
     # True: L_wae also shapes tau, so the VLM can make its thoughts easy to code instead of useful.
-    # Meta-World grid (benchmarks/metaworld_ablations.py, 3 seeds, 20 episodes per task):
-    # in distribution 67.2 ± 7.5 % (False) against 33.3 ± 1.7 % (True) and 54.4 ± 8.4 % for
-    # use_thoughts=false; under `position` 6.1 % for all three.
+    # Meta-World grid (benchmarks/metaworld_ablations.py, 3 seeds, 20 episodes per task, both with
+    # wae_near_identity_init=false): in distribution 67.2 ± 7.5 % (False) against 33.3 ± 1.7 %
+    # (True) and 54.4 ± 8.4 % for use_thoughts=false; under `position` 6.1 % for all three.
     wae_trains_thoughts: bool = False
-    # How q_phi and p_psi start. False: PyTorch's default Linear init, which makes tau_hat nearly
-    # constant at first (its sample-dependent RMS 0.023 against tau's 0.60), so the expert learns
-    # to act from the observation prefix before the interface carries anything.
-    # True: p_psi(q_phi(tau)) ~ P^T P tau (`ThoughtInterface.start_near_identity`).
-    wae_near_identity_init: bool = False
+    # How q_phi and p_psi start (the paper leaves it open). True (default): p_psi(q_phi(tau)) ~
+    # P^T P tau, P (d_z, D) semi-orthogonal (`ThoughtInterface.start_near_identity`): the identity
+    # when d_z >= D, a rank-d_z projection at pi0.5's D = 2048. False: PyTorch's Linear init, under
+    # which tau_hat starts nearly constant (sample-dependent RMS 0.023 against tau's 0.60) and the
+    # expert learns to act from the observation prefix before the interface carries anything:
+    # it then ignores z. Meta-World grid (benchmarks/metaworld_ablations.py, 3 seeds): a shuffled
+    # z raises the held-out error 1.69x (student) / 1.63x (teacher) with True, 1.05x with False;
+    # success 58.9 ± 6.3 % in distribution (False 67.2 ± 7.5, use_thoughts=false 54.4 ± 8.4),
+    # 6.7 % under `position` (False 6.1, use_thoughts=false 6.1).
+    wae_near_identity_init: bool = True
     verify_weight: float = 0.1
     ema_decay: float = 0.994
     # Active slots grow over [start, end): see `active_thought_slots`.

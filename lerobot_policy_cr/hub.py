@@ -25,6 +25,7 @@ CITATION = """@techreport{wu2026continuous,
 CARD_FIELDS = (
     "paligemma_variant", "action_expert_variant", "dtype", "chunk_size", "action_chunk_len", "n_action_steps",
     "num_thought_slots", "latent_dim", "wae_rec_weight", "wae_mmd_weight", "verify_weight", "ema_decay",
+    "wae_trains_thoughts", "wae_near_identity_init",
     "thought_curriculum_steps", "expert_reads_prefix", "use_gaussian_latent", "use_chunk_causal_mask",
     "use_thoughts", "use_self_verification", "image_resolution", "tokenizer_name",
 )  # fmt: skip
