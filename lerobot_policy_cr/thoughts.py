@@ -36,7 +36,8 @@ class ThoughtInterface(nn.Module):
         GELU(x + m) ~ x + m for x >> -m makes it ~ W2 W1 x: the encoder W1 = I, W2 = P, the decoder
         W1 = P^T, W2 = I, hence q_phi(tau) ~ P tau and p_psi(z) ~ P^T z. With d_z >= D (the tiny
         size) P^T P = I and the interface starts as the identity; with d_z < D (pi0.5: 128 < 2048)
-        it starts keeping tau's component in a random d_z-dim subspace.
+        it starts keeping tau's component in a random d_z-dim subspace. Why, with the measurement:
+        `CRConfig.wae_near_identity_init`.
         """
         width, latent = self.encoder[0].in_features, self.encoder[2].out_features
         projection = nn.init.orthogonal_(torch.empty(latent, width))  # orthonormal rows or columns
