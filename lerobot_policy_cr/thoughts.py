@@ -16,7 +16,7 @@ class ThoughtInterface(nn.Module):
     """
 
     def __init__(
-        self, num_slots: int, width: int, latent_dim: int, gaussian_latent: bool, near_identity: bool = False
+        self, num_slots: int, width: int, latent_dim: int, gaussian_latent: bool, near_identity: bool
     ):
         super().__init__()
         # Unit-RMS queries, on the scale of Gemma's sqrt(D)-scaled token embeddings.

@@ -445,8 +445,8 @@ def test_wae_terms_reach_the_thoughts_only_when_asked(trains_thoughts):
 @pytest.mark.parametrize(("width", "latent_dim"), [(64, 128), (256, 32)])
 def test_near_identity_init_starts_the_interface_as_a_projection(width, latent_dim):
     """`wae_near_identity_init`: p_psi(q_phi(tau)) = P^T P tau at init up to the GELU's error, the
-    identity when d_z >= D and an orthogonal projection of rank d_z otherwise; the default init
-    passes almost none of tau's sample-to-sample variation."""
+    identity when d_z >= D and an orthogonal projection of rank d_z otherwise; PyTorch's init
+    (near_identity=False) passes almost none of tau's sample-to-sample variation."""
     torch.manual_seed(0)
     tau = torch.randn(512, width)
     near = ThoughtInterface(1, width, latent_dim, gaussian_latent=True, near_identity=True)
@@ -455,6 +455,6 @@ def test_near_identity_init_starts_the_interface_as_a_projection(width, latent_d
     assert torch.allclose(projection @ projection, projection, atol=1e-5)
     assert torch.trace(projection).round() == min(width, latent_dim)
     assert (kept - tau @ projection.T).pow(2).mean() < 1e-3 * tau.pow(2).mean()
-    default = ThoughtInterface(1, width, latent_dim, gaussian_latent=True)
+    default = ThoughtInterface(1, width, latent_dim, gaussian_latent=True, near_identity=False)
     varied = default.decode(default.encode(tau))
     assert (varied - varied.mean(0)).pow(2).mean() < 0.05 * tau.var(0).mean()
