@@ -67,3 +67,18 @@ def load_adapter_state(network: nn.Module, state: dict[str, Tensor], source: str
     result = set_peft_model_state_dict(network, state)
     if result.unexpected_keys:
         raise KeyError(f"{source}: PEFT could not place {sorted(result.unexpected_keys)[:10]}")
+
+
+def check_same_adapter(loaded, requested) -> None:
+    """A resumed run's --peft flags must describe the adapter its checkpoint holds."""
+    fields = ("peft_type", "r", "lora_alpha", "target_modules", "modules_to_save")
+    differ = {
+        f: (getattr(loaded, f, None), getattr(requested, f, None))
+        for f in fields
+        if getattr(requested, f, None) != getattr(loaded, f, None)
+    }
+    if differ:
+        raise ValueError(
+            f"The checkpoint already holds a {loaded.peft_type.value} adapter that differs from the "
+            f"--peft flags in {differ} (checkpoint, asked): resume with the run's own --peft settings"
+        )

@@ -12,6 +12,7 @@ from pathlib import Path
 from huggingface_hub import HfApi, ModelCard, ModelCardData
 
 from .adapters import adapter_config
+from .checkpoints import save_inference_files
 from .configuration_cr import CRConfig
 
 CITATION = """@techreport{wu2026continuous,
@@ -107,7 +108,7 @@ python -m lerobot_policy_cr.policy_server --host=0.0.0.0 --port=8080   # LeRobot
 def write_hub_folder(policy, folder: Path, train_config=None, state_dict=None, dataset_meta=None) -> Path:
     """Stage the upload in `folder`: the student's inference files, train_config.json, README.md."""
     folder.mkdir(parents=True, exist_ok=True)
-    policy.save_inference_files(folder, state_dict=state_dict)
+    save_inference_files(policy, folder, state_dict=state_dict)
     model_card(policy.config, train_config, dataset_meta, adapter_config(policy.model)).save(
         folder / "README.md"
     )

@@ -10,7 +10,8 @@ One training step (paper, section "Continuous Reasoning"):
    mask (`CRModel.velocity`);
 4. the EMA teacher encodes the same prefix with its own weights, decodes the student's codes
    z with its own decoder and predicts the field for the same x_t, t (`CRPolicy.forward`).
-The losses live in `losses.py`, the thought modules in `thoughts.py`.
+The losses live in `losses.py`, the thought modules in `thoughts.py`, the checkpoint files in
+`checkpoints.py`.
 """
 
 import json
@@ -22,43 +23,23 @@ from tempfile import TemporaryDirectory
 
 import torch
 import torch.distributed as dist
-from huggingface_hub import hf_hub_download, save_torch_state_dict
-from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from lerobot.utils.import_utils import require_package
-from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
-from .adapters import (
-    ADAPTER_CONFIG_FILE,
-    ADAPTER_WEIGHTS_FILE,
-    adapter_config,
-    adapter_state,
-    add_adapter,
-    default_targets,
-    load_adapter_state,
-)
+from .adapters import adapter_config, add_adapter, check_same_adapter, default_targets
 from .backbone import CRPaliGemmaWithExpert, gemma_config
+from .checkpoints import HUB_KWARGS, load_policy, load_teacher, save_training_checkpoint
 from .configuration_cr import CRConfig
 from .ema import EMA, teacher_copy
 from .hub import model_card, push_folder, write_hub_folder
 from .kv_cache import KVCache, gemma_pass
 from .losses import flow_matching_target, global_imq_mmd, masked_velocity_loss, reconstruction_loss
 from .thoughts import ThoughtInterface
-
-STUDENT_FILE = "model.safetensors"
-TEACHER_FILE = "teacher.safetensors"
-# With an adapter, the policy's buffers (model.safetensors holds them otherwise).
-BUFFERS_FILE = "policy_buffers.safetensors"
-EMA_RESIDUAL = "ema_residual."  # teacher.safetensors keys of the EMA's bfloat16 residuals
-# Keys a π0.5 checkpoint cannot have: the thought interface, the curriculum's step counter and
-# the training noise stream.
-POLICY_BUFFERS = ("training_step", "rng_state")
-CR_ONLY_KEYS = ("model.thoughts.", *POLICY_BUFFERS)
 
 
 def action_block_starts(horizon: int, chunk_len: int, chunk_causal: bool) -> Tensor:
@@ -347,7 +328,7 @@ class CRPolicy(PI05Policy):
 
     Inherits π0.5's image preprocessing, action padding, RTC set-up, `select_action` queue and
     `reset`. Checkpoints hold the student in model.safetensors and the teacher in
-    teacher.safetensors; inference needs only the former.
+    teacher.safetensors (`checkpoints.py`); inference needs only the former.
     """
 
     config_class = CRConfig
@@ -395,30 +376,9 @@ class CRPolicy(PI05Policy):
             ema = EMA(teacher, self.model)
             if self._teacher_file is not None:
                 device = str(next(teacher.parameters()).device)
-                self._load_teacher(ema, load_file(self._teacher_file, device=device))
+                load_teacher(ema, self._teacher_file, device)
             self.teacher, self._ema = teacher, ema
         return self.teacher
-
-    def _teacher_state(self) -> dict[str, Tensor]:
-        """teacher.safetensors: the teacher's trained weights and the EMA's bfloat16 residuals."""
-        residuals = {EMA_RESIDUAL + name: r for name, r in self._ema.state_dict().items()}
-        return self._ema.trained_state() | residuals
-
-    def _load_teacher(self, ema: EMA, state: dict[str, Tensor]) -> None:
-        residuals = {k.removeprefix(EMA_RESIDUAL): v for k, v in state.items() if k.startswith(EMA_RESIDUAL)}
-        weights = {k: v for k, v in state.items() if not k.startswith(EMA_RESIDUAL)}
-        trained = ema.trained_state()
-        if set(weights) != set(trained):
-            raise KeyError(
-                f"{self._teacher_file} does not hold the teacher of the parameters that train now "
-                f"(missing {sorted(set(trained) - set(weights))[:10]}, unexpected "
-                f"{sorted(set(weights) - set(trained))[:10]}): resume with the run's own "
-                "freeze_vision_encoder / train_expert_only / PEFT settings"
-            )
-        with torch.no_grad():
-            for name, target in trained.items():
-                target.copy_(weights[name])
-        ema.load_state_dict(residuals)
 
     @property
     def active_thought_slots(self) -> int:
@@ -596,17 +556,7 @@ class CRPolicy(PI05Policy):
             requested = self._apply_peft_cli_overrides(peft_config, peft_cli_overrides or {})
         loaded = adapter_config(self.model)
         if loaded is not None:
-            fields = ("peft_type", "r", "lora_alpha", "target_modules", "modules_to_save")
-            differ = {
-                f: (getattr(loaded, f, None), getattr(requested, f, None))
-                for f in fields
-                if getattr(requested, f, None) != getattr(loaded, f, None)
-            }
-            if differ:
-                raise ValueError(
-                    f"The checkpoint already holds a {loaded.peft_type.value} adapter that differs from the "
-                    f"--peft flags in {differ} (checkpoint, asked): resume with the run's own --peft settings"
-                )
+            check_same_adapter(loaded, requested)
             logging.info("CR: the adapter was loaded with the checkpoint; training goes on with it.")
             return self
         self._validate_peft_config(requested)
@@ -623,35 +573,10 @@ class CRPolicy(PI05Policy):
         self.teacher, self._ema = None, None
         return self
 
-    # ------------------------------------------------------------ save and load
-    def save_inference_files(self, directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
-        """config.json and the student: model.safetensors, or with an adapter PEFT's
-        adapter_config.json and adapter_model.safetensors beside policy_buffers.safetensors."""
-        self.config._save_pretrained(directory)
-        state_dict = state_dict if state_dict is not None else self.state_dict()
-        student = {k: v for k, v in state_dict.items() if not k.startswith("teacher.")}
-        peft_config = adapter_config(self.model)
-        if peft_config is None:
-            save_torch_state_dict(
-                student, directory, filename_pattern="model{suffix}.safetensors", max_shard_size="1000GB"
-            )
-            return
-        network = {k.removeprefix("model."): v for k, v in student.items() if k.startswith("model.")}
-        adapter = {k: v.contiguous() for k, v in adapter_state(self.model, network).items()}
-        save_file(adapter, Path(directory) / ADAPTER_WEIGHTS_FILE, metadata={"format": "pt"})
-        peft_config.save_pretrained(directory)
-        save_file({k: student[k] for k in POLICY_BUFFERS}, Path(directory) / BUFFERS_FILE)
-
+    # --------------------------------------------------- checkpoints (checkpoints.py)
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
         """A training checkpoint: the inference files and, once training has begun, the teacher."""
-        self.save_inference_files(save_directory, state_dict)
-        if self._ema is not None:
-            save_torch_state_dict(
-                self._teacher_state(),
-                save_directory,
-                filename_pattern="teacher{suffix}.safetensors",
-                max_shard_size="1000GB",
-            )
+        save_training_checkpoint(self, save_directory, state_dict)
 
     def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):
         """Upload the inference artefact (no teacher) with a CR model card (`hub.py`)."""
@@ -673,133 +598,15 @@ class CRPolicy(PI05Policy):
     def from_pretrained(
         cls, pretrained_name_or_path, *, config: CRConfig | None = None, **kwargs
     ) -> "CRPolicy":
-        """Load a CR checkpoint, or warm-start from a π0.5 checkpoint (`lerobot/pi05_base` or a dir).
-
-        Strict: from a CR checkpoint nothing may be missing; from π0.5 only the CR-only modules
-        (`CR_ONLY_KEYS`), which are listed in the log. Any unexpected key is an error. The
-        teacher is read from teacher.safetensors when the policy trains (resume), else it
-        starts as the loaded student.
-        """
-        hub_kwargs = {
-            k: kwargs.pop(k)
-            for k in ("revision", "cache_dir", "token", "force_download", "local_files_only")
-            if k in kwargs
-        }
+        """Load a CR checkpoint, or warm-start from a π0.5 checkpoint (`lerobot/pi05_base` or a
+        dir), strictly (`checkpoints.load_policy`). The teacher is read from teacher.safetensors
+        when the policy trains (resume), else it starts as the loaded student."""
+        hub_kwargs = {k: kwargs.pop(k) for k in HUB_KWARGS if k in kwargs}
         for unused in ("strict", "proxies", "resume_download"):
             kwargs.pop(unused, None)
         if config is None:
             config = CRConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
-        if _checkpoint_file(pretrained_name_or_path, ADAPTER_CONFIG_FILE, hub_kwargs, required=False):
-            return cls._from_adapter_checkpoint(pretrained_name_or_path, config, hub_kwargs, kwargs)
-        policy = cls(config, **kwargs)
-        student_file = _checkpoint_file(pretrained_name_or_path, STUDENT_FILE, hub_kwargs, required=True)
-        state = load_file(student_file)
-        state = policy._fix_pytorch_state_dict_keys(state, config)  # π0.5's key fixes
-        state = {
-            k if k.startswith(("model.", *POLICY_BUFFERS)) else f"model.{k}": v for k, v in state.items()
-        }
-        from_pi05 = not any(k.startswith(CR_ONLY_KEYS) for k in state)
-        missing = load_state_dict_strictly(
-            policy, state, allowed_missing=CR_ONLY_KEYS if from_pi05 else (), exclude=("teacher.",)
-        )
-        if missing:
-            logging.info(
-                "Warm start from π0.5 %s: new CR modules %s", pretrained_name_or_path, sorted(missing)
-            )
-        if config.verification_enabled:  # loaded only if the policy trains (`_ensure_teacher`)
-            policy._teacher_file = _checkpoint_file(
-                pretrained_name_or_path, TEACHER_FILE, hub_kwargs, required=False
-            )
+        policy = load_policy(cls, pretrained_name_or_path, config, hub_kwargs, kwargs)
         policy.to(config.device)
         policy.eval()
         return policy
-
-    @classmethod
-    def _from_adapter_checkpoint(cls, name_or_path, config: CRConfig, hub_kwargs: dict, kwargs) -> "CRPolicy":
-        """A PEFT run's checkpoint: the base policy its adapter_config.json names (a π0.5 or CR
-        checkpoint, loaded as above), the adapter, the policy's buffers and, to train, the teacher."""
-        require_package("peft", extra="peft")
-        from peft import PeftConfig
-
-        files = {
-            name: _checkpoint_file(name_or_path, name, hub_kwargs, required=True)
-            for name in (ADAPTER_CONFIG_FILE, ADAPTER_WEIGHTS_FILE, BUFFERS_FILE)
-        }
-        peft_config = PeftConfig.from_pretrained(os.path.dirname(files[ADAPTER_CONFIG_FILE]))
-        base = peft_config.base_model_name_or_path
-        if not base:
-            raise ValueError(
-                f"{files[ADAPTER_CONFIG_FILE]} names no base_model_name_or_path to put the adapter on"
-            )
-        policy = cls.from_pretrained(base, config=config, **kwargs)
-        if adapter_config(policy.model) is not None:
-            raise ValueError(f"The base {base} of the adapter {name_or_path} holds an adapter itself")
-        add_adapter(policy.model, peft_config)
-        load_adapter_state(policy.model, load_file(files[ADAPTER_WEIGHTS_FILE]), files[ADAPTER_WEIGHTS_FILE])
-        buffers = load_file(files[BUFFERS_FILE])
-        if set(buffers) != set(POLICY_BUFFERS):
-            raise KeyError(
-                f"{files[BUFFERS_FILE]} holds {sorted(buffers)}, expected {sorted(POLICY_BUFFERS)}"
-            )
-        with torch.no_grad():
-            for name in POLICY_BUFFERS:
-                getattr(policy, name).copy_(buffers[name])
-        policy._teacher_file = (
-            _checkpoint_file(name_or_path, TEACHER_FILE, hub_kwargs, required=False)
-            if config.verification_enabled
-            else None
-        )
-        policy.to(config.device)
-        policy.eval()
-        return policy
-
-
-def _checkpoint_file(name_or_path, filename: str, hub_kwargs: dict, required: bool) -> str | None:
-    """Path of `filename` in a local checkpoint directory or a Hub repo; None if absent and optional."""
-    if os.path.isdir(name_or_path):
-        path = os.path.join(name_or_path, filename)
-        if os.path.isfile(path):
-            return path
-        if required:
-            raise FileNotFoundError(f"{filename} not found in the checkpoint directory {name_or_path}")
-        return None
-    try:
-        return hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs)
-    except Exception as error:
-        repo_lacks_file = isinstance(error, EntryNotFoundError) and not isinstance(
-            error, LocalEntryNotFoundError
-        )
-        if not required:
-            return None
-        if repo_lacks_file:
-            raise
-        raise FileNotFoundError(  # offline, unknown or gated repo
-            f"Could not get {filename} of {name_or_path!r} from the Hugging Face Hub ({type(error).__name__}). "
-            "Offline, pass a local directory that holds it: --policy.pretrained_path=<dir> "
-            "(or --policy.path=<dir> for lerobot-eval)."
-        ) from error
-
-
-def load_state_dict_strictly(
-    module: nn.Module,
-    state: dict[str, Tensor],
-    allowed_missing: tuple[str, ...] = (),
-    exclude: tuple[str, ...] = (),
-) -> list[str]:
-    """`load_state_dict` that fails on any unexpected key and on missing keys outside
-    `allowed_missing` (prefixes). Keys under `exclude` are not expected; a key whose tensor is
-    tied to a loaded key (safetensors stores shared tensors once) counts as loaded.
-    Returns the allowed missing keys."""
-    expected = {k: v for k, v in module.state_dict(keep_vars=True).items() if not k.startswith(exclude)}
-    unexpected = sorted(set(state) - set(expected))
-    if unexpected:
-        raise KeyError(
-            f"Unexpected keys in the checkpoint (architecture or config mismatch): {unexpected[:20]}"
-        )
-    loaded_tensors = {id(expected[k]) for k in state}
-    missing = sorted(k for k in expected if k not in state and id(expected[k]) not in loaded_tensors)
-    not_allowed = [k for k in missing if not k.startswith(allowed_missing)]
-    if not_allowed:
-        raise KeyError(f"Keys missing from the checkpoint: {not_allowed[:20]} ({len(not_allowed)} in all)")
-    module.load_state_dict(state, strict=False)
-    return missing

@@ -4,7 +4,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from lerobot_policy_cr.modeling_cr import EMA_RESIDUAL, CRPolicy
+from lerobot_policy_cr.checkpoints import EMA_RESIDUAL
+from lerobot_policy_cr.modeling_cr import CRPolicy
 from tiny import tiny_batch, tiny_config, train_steps
 
 

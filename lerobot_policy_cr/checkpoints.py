@@ -1,0 +1,215 @@
+"""The files of a CR checkpoint: what each holds, how it is written and how it is read back strictly.
+
+A checkpoint directory (or Hub repo) holds
+- config.json: the `CRConfig`;
+- the student, in one of two forms:
+  - model.safetensors: the network (`model.*`) and the policy's buffers (`POLICY_BUFFERS`);
+  - with a PEFT adapter (`adapters.py`): PEFT's adapter_config.json (which names the base
+    checkpoint) and adapter_model.safetensors, beside policy_buffers.safetensors;
+- teacher.safetensors, in training checkpoints only (never on the Hub): the EMA teacher's
+  trained weights and the EMA's bfloat16 residuals (keys `ema_residual.*`).
+
+Loading is strict: a missing or unexpected weight is an error, except the CR-only modules of a
+π0.5 warm start (`CR_ONLY_KEYS`), which are listed in the log.
+"""
+
+import logging
+import os
+from pathlib import Path
+
+import torch
+from huggingface_hub import hf_hub_download, save_torch_state_dict
+from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+from lerobot.utils.import_utils import require_package
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+from .adapters import (
+    ADAPTER_CONFIG_FILE,
+    ADAPTER_WEIGHTS_FILE,
+    adapter_config,
+    adapter_state,
+    add_adapter,
+    load_adapter_state,
+)
+from .ema import EMA
+
+STUDENT_FILE = "model.safetensors"
+TEACHER_FILE = "teacher.safetensors"
+# With an adapter, the policy's buffers (model.safetensors holds them otherwise).
+BUFFERS_FILE = "policy_buffers.safetensors"
+EMA_RESIDUAL = "ema_residual."  # teacher.safetensors keys of the EMA's bfloat16 residuals
+# Keys a π0.5 checkpoint cannot have: the thought interface, the curriculum's step counter and
+# the training noise stream.
+POLICY_BUFFERS = ("training_step", "rng_state")
+CR_ONLY_KEYS = ("model.thoughts.", *POLICY_BUFFERS)
+HUB_KWARGS = ("revision", "cache_dir", "token", "force_download", "local_files_only")
+
+
+# ------------------------------------------------------------------------------------ writing
+def save_inference_files(policy, directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+    """config.json and the student: model.safetensors, or with an adapter PEFT's
+    adapter_config.json and adapter_model.safetensors beside policy_buffers.safetensors."""
+    policy.config._save_pretrained(directory)
+    state_dict = state_dict if state_dict is not None else policy.state_dict()
+    student = {k: v for k, v in state_dict.items() if not k.startswith("teacher.")}
+    peft_config = adapter_config(policy.model)
+    if peft_config is None:
+        save_torch_state_dict(
+            student, directory, filename_pattern="model{suffix}.safetensors", max_shard_size="1000GB"
+        )
+        return
+    network = {k.removeprefix("model."): v for k, v in student.items() if k.startswith("model.")}
+    adapter = {k: v.contiguous() for k, v in adapter_state(policy.model, network).items()}
+    save_file(adapter, Path(directory) / ADAPTER_WEIGHTS_FILE, metadata={"format": "pt"})
+    peft_config.save_pretrained(directory)
+    save_file({k: student[k] for k in POLICY_BUFFERS}, Path(directory) / BUFFERS_FILE)
+
+
+def save_training_checkpoint(policy, directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+    """The inference files and, once training has begun, teacher.safetensors."""
+    save_inference_files(policy, directory, state_dict)
+    if policy._ema is not None:
+        save_torch_state_dict(
+            teacher_state(policy._ema),
+            directory,
+            filename_pattern="teacher{suffix}.safetensors",
+            max_shard_size="1000GB",
+        )
+
+
+def teacher_state(ema: EMA) -> dict[str, Tensor]:
+    """teacher.safetensors: the teacher's trained weights and the EMA's bfloat16 residuals."""
+    residuals = {EMA_RESIDUAL + name: r for name, r in ema.state_dict().items()}
+    return ema.trained_state() | residuals
+
+
+# ------------------------------------------------------------------------------------ reading
+def load_teacher(ema: EMA, teacher_file: str, device: str) -> None:
+    """Put teacher.safetensors into the teacher `ema` updates: its weights and residuals must be
+    exactly those of the parameters that train now."""
+    state = load_file(teacher_file, device=device)
+    residuals = {k.removeprefix(EMA_RESIDUAL): v for k, v in state.items() if k.startswith(EMA_RESIDUAL)}
+    weights = {k: v for k, v in state.items() if not k.startswith(EMA_RESIDUAL)}
+    trained = ema.trained_state()
+    if set(weights) != set(trained):
+        raise KeyError(
+            f"{teacher_file} does not hold the teacher of the parameters that train now "
+            f"(missing {sorted(set(trained) - set(weights))[:10]}, unexpected "
+            f"{sorted(set(weights) - set(trained))[:10]}): resume with the run's own "
+            "freeze_vision_encoder / train_expert_only / PEFT settings"
+        )
+    with torch.no_grad():
+        for name, target in trained.items():
+            target.copy_(weights[name])
+    ema.load_state_dict(residuals)
+
+
+def load_policy(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwargs: dict):
+    """A CR checkpoint, or a warm start from a π0.5 checkpoint (`lerobot/pi05_base` or a dir).
+
+    Strict: from a CR checkpoint nothing may be missing; from π0.5 only the CR-only modules
+    (`CR_ONLY_KEYS`). Any unexpected key is an error. The teacher file is only located here: the
+    policy reads it when it first trains (resume), else the teacher starts as the student.
+    """
+    if checkpoint_file(name_or_path, ADAPTER_CONFIG_FILE, hub_kwargs, required=False):
+        return load_adapter_checkpoint(policy_class, name_or_path, config, hub_kwargs, policy_kwargs)
+    policy = policy_class(config, **policy_kwargs)
+    state = load_file(checkpoint_file(name_or_path, STUDENT_FILE, hub_kwargs, required=True))
+    state = policy._fix_pytorch_state_dict_keys(state, config)  # π0.5's key fixes
+    state = {k if k.startswith(("model.", *POLICY_BUFFERS)) else f"model.{k}": v for k, v in state.items()}
+    from_pi05 = not any(k.startswith(CR_ONLY_KEYS) for k in state)
+    missing = load_state_dict_strictly(
+        policy, state, allowed_missing=CR_ONLY_KEYS if from_pi05 else (), exclude=("teacher.",)
+    )
+    if missing:
+        logging.info("Warm start from π0.5 %s: new CR modules %s", name_or_path, sorted(missing))
+    if config.verification_enabled:
+        policy._teacher_file = checkpoint_file(name_or_path, TEACHER_FILE, hub_kwargs, required=False)
+    return policy
+
+
+def load_adapter_checkpoint(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwargs: dict):
+    """A PEFT run's checkpoint: the base policy its adapter_config.json names (a π0.5 or CR
+    checkpoint, loaded as above), the adapter, the policy's buffers and, to train, the teacher."""
+    require_package("peft", extra="peft")
+    from peft import PeftConfig
+
+    files = {
+        name: checkpoint_file(name_or_path, name, hub_kwargs, required=True)
+        for name in (ADAPTER_CONFIG_FILE, ADAPTER_WEIGHTS_FILE, BUFFERS_FILE)
+    }
+    peft_config = PeftConfig.from_pretrained(os.path.dirname(files[ADAPTER_CONFIG_FILE]))
+    base = peft_config.base_model_name_or_path
+    if not base:
+        raise ValueError(
+            f"{files[ADAPTER_CONFIG_FILE]} names no base_model_name_or_path to put the adapter on"
+        )
+    policy = load_policy(policy_class, base, config, {}, policy_kwargs)
+    if adapter_config(policy.model) is not None:
+        raise ValueError(f"The base {base} of the adapter {name_or_path} holds an adapter itself")
+    add_adapter(policy.model, peft_config)
+    load_adapter_state(policy.model, load_file(files[ADAPTER_WEIGHTS_FILE]), files[ADAPTER_WEIGHTS_FILE])
+    buffers = load_file(files[BUFFERS_FILE])
+    if set(buffers) != set(POLICY_BUFFERS):
+        raise KeyError(f"{files[BUFFERS_FILE]} holds {sorted(buffers)}, expected {sorted(POLICY_BUFFERS)}")
+    with torch.no_grad():
+        for name in POLICY_BUFFERS:
+            getattr(policy, name).copy_(buffers[name])
+    policy._teacher_file = (
+        checkpoint_file(name_or_path, TEACHER_FILE, hub_kwargs, required=False)
+        if config.verification_enabled
+        else None
+    )
+    return policy
+
+
+def checkpoint_file(name_or_path, filename: str, hub_kwargs: dict, required: bool) -> str | None:
+    """Path of `filename` in a local checkpoint directory or a Hub repo; None if absent and optional."""
+    if os.path.isdir(name_or_path):
+        path = os.path.join(name_or_path, filename)
+        if os.path.isfile(path):
+            return path
+        if required:
+            raise FileNotFoundError(f"{filename} not found in the checkpoint directory {name_or_path}")
+        return None
+    try:
+        return hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs)
+    except Exception as error:
+        repo_lacks_file = isinstance(error, EntryNotFoundError) and not isinstance(
+            error, LocalEntryNotFoundError
+        )
+        if not required:
+            return None
+        if repo_lacks_file:
+            raise
+        raise FileNotFoundError(  # offline, unknown or gated repo
+            f"Could not get {filename} of {name_or_path!r} from the Hugging Face Hub ({type(error).__name__}). "
+            "Offline, pass a local directory that holds it: --policy.pretrained_path=<dir> "
+            "(or --policy.path=<dir> for lerobot-eval)."
+        ) from error
+
+
+def load_state_dict_strictly(
+    module: nn.Module,
+    state: dict[str, Tensor],
+    allowed_missing: tuple[str, ...] = (),
+    exclude: tuple[str, ...] = (),
+) -> list[str]:
+    """`load_state_dict` that fails on any unexpected key and on missing keys outside
+    `allowed_missing` (prefixes). Keys under `exclude` are not expected; a key whose tensor is
+    tied to a loaded key (safetensors stores shared tensors once) counts as loaded.
+    Returns the allowed missing keys."""
+    expected = {k: v for k, v in module.state_dict(keep_vars=True).items() if not k.startswith(exclude)}
+    unexpected = sorted(set(state) - set(expected))
+    if unexpected:
+        raise KeyError(
+            f"Unexpected keys in the checkpoint (architecture or config mismatch): {unexpected[:20]}"
+        )
+    loaded_tensors = {id(expected[k]) for k in state}
+    missing = sorted(k for k in expected if k not in state and id(expected[k]) not in loaded_tensors)
+    not_allowed = [k for k in missing if not k.startswith(allowed_missing)]
+    if not_allowed:
+        raise KeyError(f"Keys missing from the checkpoint: {not_allowed[:20]} ({len(not_allowed)} in all)")
+    module.load_state_dict(state, strict=False)
+    return missing
