@@ -1,16 +1,21 @@
-"""CR and its four ablations on Meta-World, the same data, steps and seeds; resumable, run by hand.
+"""CR against π0.5 and CR's ablations on Meta-World: the same data, steps and seeds; resumable, run by hand.
 
-Every cell is (variant, training seed, perturbation): train the variant with stock lerobot-train
-(the main job's flags, examples/metaworld_main.py), evaluate with stock lerobot-eval
-(`--env.type=cr_metaworld`), and append one JSON line to RESULTS. Cells already in RESULTS are
-skipped and a trained checkpoint is reused, so the grid fills over several sessions: stop it
-any time and run the same command again. Cells run in the order of `cells()`, most informative
-first. On 2 cores, two processes on different seeds with OMP_NUM_THREADS=1 each train at ~1.4
-steps/s apiece, against ~2 steps/s for one process on both cores.
+Every cell is (variant, training seed, perturbation, strength): train the variant with stock
+lerobot-train (the main job's flags, examples/metaworld_main.py), evaluate it with stock
+lerobot-eval (`--env.type=cr_metaworld`) on the same episode seeds as every other cell, and
+append one JSON line to the grid's results file. Cells already there are skipped and a trained
+checkpoint is reused, so a grid fills over several sessions: stop it any time and run the same
+command again. Two grids:
+- `evidence` (EVIDENCE_RESULTS): `full` against `pi05_like` (π0.5 at our scale), trained with the
+  same seed (the same data order) at one commit, at `none` and at the graded position shifts
+  `STRENGTHS`, seed by seed; then the second tier (`SECOND_TIER`) at the same cells;
+- `ablations` (RESULTS): the ablation grid of issues 1-13, `none` and the ungraded families.
+Run two processes on different seeds with OMP_NUM_THREADS=1 each (2 cores).
 
-    MUJOCO_GL=egl python benchmarks/metaworld_ablations.py              # fill the grid
-    MUJOCO_GL=egl python benchmarks/metaworld_ablations.py --variants full --seeds 2   # a subset
-    python benchmarks/metaworld_ablations.py --report                    # table + plot -> README
+    MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_ablations.py --seeds 1   # fill
+    python benchmarks/metaworld_ablations.py --calibrate --variants pi05_like --seeds 1 \
+        --strengths 0.05,0.1,0.2,0.3 --episodes 10   # eval only, rows to CALIBRATION
+    python benchmarks/metaworld_ablations.py --report    # tables and curve -> benchmarks/README.md
 """
 
 import argparse
@@ -28,9 +33,13 @@ sys.path.insert(0, str(ROOT / "examples"))
 from metaworld_main import TASKS, eval_flags, lerobot, train_flags
 
 RESULTS = ROOT / "benchmarks" / "results" / "metaworld_ablations.jsonl"
+EVIDENCE_RESULTS = ROOT / "benchmarks" / "results" / "metaworld_evidence.jsonl"
+CALIBRATION = ROOT / "benchmarks" / "results" / "shift_calibration.jsonl"
 REUSABILITY = ROOT / "benchmarks" / "results" / "metaworld_reusability.jsonl"
 VARIANTS = {
     "full": [],
+    # π0.5 at our scale: CR with every CR part off (π0.5's expert, one attention block over H).
+    "pi05_like": ["--policy.use_thoughts=false", "--policy.use_chunk_causal_mask=false"],
     "no_thoughts": ["--policy.use_thoughts=false"],
     "no_gaussian_latent": ["--policy.use_gaussian_latent=false"],
     "no_self_verification": ["--policy.use_self_verification=false"],
@@ -45,20 +54,45 @@ VARIANTS = {
     # Rows labelled "... (random wae init)" were trained that way too.
     "random_wae_init": ["--policy.wae_near_identity_init=false"],
 }
-PERTURBATIONS = ("none", "position", "object", "semantic", "task")
-SEEDS = (1, 2, 3)
+# The graded position family (`--env.perturbation=position_widened --env.strength=s`); strength 0
+# is `none`, draw for draw. Fixed after calibration (CALIBRATION): see `calibrated strengths`.
+STRENGTHS = (0.1, 0.2, 0.3)
+EVIDENCE = ("pi05_like", "full")  # the paired comparison, its reference first
+SECOND_TIER = ("no_thoughts", "no_gaussian_latent", "random_wae_init")
+LEGACY = ("position", "object", "semantic", "task")  # ungraded: strength = ungraded_strength()
+SEEDS = tuple(range(1, 13))
+PAIRED_SEEDS = SEEDS[:6]  # the minimum; seeds 7-12 until the paired CI is within ±6 points
+OLD_SEEDS = SEEDS[:3]  # the ablation grid of issues 1-13
 HELD_OUT_SEED = 100_000  # the expert recordings use seeds 0 .. 1000·len(TASKS)
 
 
-def cells() -> list[tuple[str, int, str]]:
-    """(variant, seed, perturbation), most informative first: seed 1 of every variant on `none` and
-    `position` (full CR trained worse than `use_thoughts=false` there: which component costs?),
-    then seeds 2 and 3 of full CR and `use_thoughts=false`, then the rest."""
-    first = [(v, SEEDS[0], p) for v in VARIANTS for p in ("none", "position")]
-    then = [(v, s, p) for s in SEEDS[1:] for v in ("full", "no_thoughts") for p in ("none", "position")]
-    rest = [(v, s, p) for s in SEEDS[1:] for v in list(VARIANTS)[2:] for p in ("none", "position")]
-    rest += [(v, s, p) for s in SEEDS for v in VARIANTS for p in PERTURBATIONS[2:]]
-    return first + then + rest
+def ungraded_strength(perturbation: str) -> float:
+    """The `strength` field of an ungraded family's rows: `position`'s margin (0.5), 1 for the
+    others (their one setting); 0 is the training distribution (`none`)."""
+    return 0.0 if perturbation == "none" else 0.5 if perturbation == "position" else 1.0
+
+
+def graded_shifts() -> list[tuple[str, float]]:
+    return [("none", 0.0)] + [("position_widened", s) for s in STRENGTHS]
+
+
+def evidence_cells() -> list[tuple[str, int, str, float]]:
+    """(variant, seed, perturbation, strength) of the evidence grid, most informative first: the
+    pair (`EVIDENCE`) seed by seed, then the second tier on the first six seeds."""
+    shifts = graded_shifts()
+    evidence = [(v, s, *shift) for s in SEEDS for v in EVIDENCE for shift in shifts]
+    second = [(v, s, *shift) for s in PAIRED_SEEDS for v in SECOND_TIER for shift in shifts]
+    return evidence + second
+
+
+def ablation_cells() -> list[tuple[str, int, str, float]]:
+    """The ablation grid of issues 1-13: every variant but `pi05_like`, seeds 1-3, `none` and the
+    ungraded families."""
+    variants = [v for v in VARIANTS if v != "pi05_like"]
+    return [(v, s, p, ungraded_strength(p)) for s in OLD_SEEDS for v in variants for p in ("none", *LEGACY)]
+
+
+GRIDS = {"evidence": (EVIDENCE_RESULTS, evidence_cells), "ablations": (RESULTS, ablation_cells)}
 
 
 def rows(results: Path) -> list[dict]:
@@ -82,7 +116,8 @@ def git_commit() -> str:
 
 
 def train_variant(out: Path, variant: str, seed: int, steps: int) -> Path:
-    """The variant's checkpoint: reused when complete, resumed when a run stopped half-way."""
+    """The variant's checkpoint: reused when complete, resumed when a run stopped half-way. The
+    commit it was trained at is kept beside it (`train_commit`), for the rows to name."""
     train_dir = out / f"{variant}-seed{seed}" / "train"
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
     final = train_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model"
@@ -92,30 +127,79 @@ def train_variant(out: Path, variant: str, seed: int, steps: int) -> Path:
         lerobot("lerobot-train", "--resume=true", f"--config_path={checkpoint / 'train_config.json'}")
     else:
         shutil.rmtree(train_dir, ignore_errors=True)
+        train_dir.parent.mkdir(parents=True, exist_ok=True)
+        (train_dir.parent / "train_commit").write_text(git_commit() + "\n")
         flags = train_flags(out / "dataset", train_dir, steps, seed, save_freq=steps // 2)
         lerobot("lerobot-train", *flags, *VARIANTS[variant])
     return checkpoint
 
 
-def run_cell(out: Path, variant: str, seed: int, perturbation: str, steps: int, episodes: int) -> dict:
-    checkpoint = train_variant(out, variant, seed, steps)
-    eval_dir = out / f"{variant}-seed{seed}" / f"eval-{perturbation}"
+def evaluate(checkpoint: Path, eval_dir: Path, perturbation: str, strength: float, episodes: int) -> dict:
+    """One stock lerobot-eval over the three tasks (episode seeds from 1000, as every cell); the
+    row's success fields, each episode's success included (cells pair episode by episode)."""
     shutil.rmtree(eval_dir, ignore_errors=True)
     start = time.time()
-    lerobot("lerobot-eval", *eval_flags(checkpoint, eval_dir, TASKS, perturbation, episodes, episodes))
+    flags = eval_flags(checkpoint, eval_dir, TASKS, perturbation, episodes, episodes)
+    lerobot("lerobot-eval", *flags, *([f"--env.strength={strength}"] if strength else []))
     info = json.loads((eval_dir / "eval_info.json").read_text())
+    return {
+        "success": {task: group["pc_success"] for task, group in info["per_group"].items()},
+        "episode_successes": {
+            t["task_group"]: [bool(x) for x in t["metrics"]["successes"]] for t in info["per_task"]
+        },
+        "episodes_per_task": episodes,
+        "overall_success": info["overall"]["pc_success"],
+        "eval_seconds": round(time.time() - start),
+    }
+
+
+def run_cell(
+    out: Path, variant: str, seed: int, perturbation: str, strength: float, steps: int, episodes: int
+) -> dict:
+    checkpoint = train_variant(out, variant, seed, steps)
+    eval_dir = out / f"{variant}-seed{seed}" / f"eval-{perturbation}-{strength:g}"
     return {
         "variant": variant,
         "seed": seed,
         "perturbation": perturbation,
-        "success": {task: group["pc_success"] for task, group in info["per_group"].items()},
-        "episodes_per_task": episodes,
-        "overall_success": info["overall"]["pc_success"],
+        "strength": strength,
+        **evaluate(checkpoint, eval_dir, perturbation, strength, episodes),
         "train_steps": steps,
         "train_flags": VARIANTS[variant],
-        "eval_seconds": round(time.time() - start),
+        "train_commit": (checkpoint.parents[3] / "train_commit").read_text().strip(),
         "commit": git_commit(),
     }
+
+
+def calibrate(out: Path, steps: int, episodes: int, variants: list[str], seeds: list[int], strengths) -> None:
+    """Eval only: each trained checkpoint of `variants` x `seeds` at each graded strength, rows
+    appended to CALIBRATION (same fields as RESULTS), to choose `STRENGTHS`."""
+    done = {(r["variant"], r["seed"], r["strength"], r["episodes_per_task"]) for r in rows(CALIBRATION)}
+    for variant in variants:
+        for seed in seeds:
+            final = (
+                out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+            )
+            if not final.exists():
+                print(f"calibrate: {variant} seed {seed} is not trained ({final}): skipped", flush=True)
+                continue
+            for strength in strengths:
+                if (variant, seed, strength, episodes) in done:
+                    continue
+                eval_dir = out / f"{variant}-seed{seed}" / f"calibrate-{strength:g}"
+                row = {
+                    "variant": variant,
+                    "seed": seed,
+                    "perturbation": "position_widened",
+                    "strength": strength,
+                    **evaluate(final, eval_dir, "position_widened", strength, episodes),
+                    "train_commit": (final.parents[3] / "train_commit").read_text().strip(),
+                    "commit": git_commit(),
+                }
+                append(CALIBRATION, row)
+                print(
+                    f"calibrate {variant} seed {seed} s={strength}: {row['overall_success']:.1f}%", flush=True
+                )
 
 
 def score_reusability(out: Path, steps: int, variants: list[str], seeds: list[int]) -> None:
@@ -142,7 +226,13 @@ def score_reusability(out: Path, steps: int, variants: list[str], seeds: list[in
 
 
 def fill(
-    out: Path, steps: int, episodes: int, expert_episodes: int, variants: list[str], seeds: list[int]
+    out: Path,
+    grid: str,
+    steps: int,
+    episodes: int,
+    expert_episodes: int,
+    variants: list[str],
+    seeds: list[int],
 ) -> None:
     from record_metaworld import record
 
@@ -151,19 +241,21 @@ def fill(
     if not (out / "held_out" / "meta" / "info.json").exists():  # other seeds than the training data
         record(out / "held_out", TASKS.split(","), 3, seed=HELD_OUT_SEED, repo_id="local/held_out")
     score_reusability(out, steps, variants, seeds)
-    done = {(r["variant"], r["seed"], r["perturbation"]) for r in rows(RESULTS)}
+    results, cells = GRIDS[grid]
+    done = {(r["variant"], r["seed"], r["perturbation"], r["strength"]) for r in rows(results)}
     for cell in cells():
         if cell in done or cell[0] not in variants or cell[1] not in seeds:
             continue
         row = run_cell(out, *cell, steps, episodes)
-        append(RESULTS, row)
-        print(f"{cell}: {row['overall_success']:.1f}% -> {RESULTS}", flush=True)
+        append(results, row)
+        print(f"{cell}: {row['overall_success']:.1f}% -> {results}", flush=True)
         score_reusability(out, steps, variants, seeds)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default="outputs/ablations")
+    parser.add_argument("--grid", choices=sorted(GRIDS), default="evidence")
+    parser.add_argument("--out", default=None, help="checkpoints and evals (default outputs/<grid>)")
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task")
     parser.add_argument("--expert-episodes", type=int, default=15, help="recorded per task")
@@ -171,9 +263,11 @@ def main():
         "--variants", default=",".join(VARIANTS), help=f"comma list, a subset of {','.join(VARIANTS)}"
     )
     parser.add_argument(
-        "--seeds", default=",".join(map(str, SEEDS)), help="comma list of training seeds, a subset of 1,2,3"
+        "--seeds", default=",".join(map(str, SEEDS)), help="comma list of training seeds, 1-12"
     )
-    parser.add_argument("--report", action="store_true", help="render the table and plot from RESULTS")
+    parser.add_argument("--calibrate", action="store_true", help="eval trained checkpoints at --strengths")
+    parser.add_argument("--strengths", default="0.05,0.1,0.2,0.3,0.5", help="with --calibrate")
+    parser.add_argument("--report", action="store_true", help="render the tables and plots from RESULTS")
     args = parser.parse_args()
     variants = args.variants.split(",")
     if unknown := sorted(set(variants) - set(VARIANTS)):
@@ -182,13 +276,18 @@ def main():
     if unknown := sorted(set(seeds) - set(SEEDS)):
         parser.error(f"--seeds: unknown {unknown}; choose from {list(SEEDS)}")
     if args.report:
-        from render_ablations import render
+        from render_ablations import render_all
 
-        print(render(RESULTS))
+        print(render_all())
         return
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    fill(Path(args.out), args.steps, args.episodes, args.expert_episodes, variants, seeds)
+    out = Path(args.out or f"outputs/{args.grid}")
+    if args.calibrate:
+        strengths = [float(s) for s in args.strengths.split(",")]
+        calibrate(out, args.steps, args.episodes, variants, seeds, strengths)
+    else:
+        fill(out, args.grid, args.steps, args.episodes, args.expert_episodes, variants, seeds)
 
 
 if __name__ == "__main__":

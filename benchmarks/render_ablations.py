@@ -1,13 +1,16 @@
-"""Render benchmarks/results/metaworld_ablations.jsonl: a markdown table and a bar plot.
+"""Render the Meta-World grids (benchmarks/metaworld_ablations.py) into benchmarks/README.md.
 
-Each cell of the table is the overall success (%) over the tasks, mean ± std over training seeds
-(std over seeds, ddof = 1; "n=" counts the seeds that have finished so far).
+Every cell is the overall success (%) over the three tasks, as mean ± the half-width of its 95 %
+confidence interval over training seeds: a t interval, mean ± t(0.975, n - 1) · s / sqrt(n) with
+s the sample std (ddof = 1); "–" where one seed cannot give one. The paired difference
+full − pi05_like at a shift is the same t interval over the per-seed differences of two models
+trained with the same seed and evaluated on the same episodes (a paired t over seeds; episodes
+are not resampled, so the interval is over training seeds only).
 
-    python benchmarks/render_ablations.py
+    python benchmarks/render_ablations.py    # or: python benchmarks/metaworld_ablations.py --report
 """
 
 import json
-import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -16,72 +19,145 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from scipy import stats
 
-RESULTS = Path(__file__).resolve().parent / "results" / "metaworld_ablations.jsonl"
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results" / "metaworld_ablations.jsonl"
+EVIDENCE_RESULTS = RESULTS.with_name("metaworld_evidence.jsonl")
 REUSABILITY = RESULTS.with_name("metaworld_reusability.jsonl")
+README = HERE / "README.md"
+REFERENCE, CANDIDATE = "pi05_like", "full"
 
 
-def load(results: Path) -> dict[tuple[str, str], list[float]]:
-    """(variant, perturbation) -> overall success (%) of each finished seed."""
-    cells = defaultdict(list)
-    for line in results.read_text().splitlines():
-        if line.strip():
-            row = json.loads(line)
-            cells[(row["variant"], row["perturbation"])].append(row["overall_success"])
+def read_rows(results: Path) -> list[dict]:
+    return [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
+
+
+def shift_name(perturbation: str, strength: float) -> str:
+    """A column name: the family, and the strength of a graded one."""
+    return perturbation if perturbation != "position_widened" else f"widened {strength:g}"
+
+
+def ci95(values: list[float]) -> tuple[float, float]:
+    """(mean, half-width of the 95 % t interval); the half-width is nan for a single value."""
+    values = np.asarray(values, dtype=float)
+    if len(values) < 2:
+        return float(values.mean()), float("nan")
+    half = stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values))
+    return float(values.mean()), float(half)
+
+
+def cell_text(values: list[float]) -> str:
+    if not values:
+        return "–"
+    mean, half = ci95(values)
+    return f"{mean:.1f} ± {'–' if np.isnan(half) else f'{half:.1f}'} (n={len(values)})"
+
+
+def by_cell(rows: list[dict]) -> dict[tuple[str, str], dict[int, float]]:
+    """(variant, shift name) -> {seed: overall success (%)}."""
+    cells = defaultdict(dict)
+    for row in rows:
+        cells[(row["variant"], shift_name(row["perturbation"], row["strength"]))][row["seed"]] = row[
+            "overall_success"
+        ]
     return cells
 
 
-def mean_std(values: list[float]) -> tuple[float, float]:
-    return float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
-
-
-def render(results: Path = RESULTS) -> str:
-    cells = load(results)
+def success_table(rows: list[dict]) -> str:
+    """Markdown: a row per variant, a column per shift, each cell mean ± 95 % CI (n seeds)."""
+    cells = by_cell(rows)
     variants = list(dict.fromkeys(v for v, _ in cells))
-    perturbations = list(dict.fromkeys(p for _, p in cells))
-    lines = ["| variant | " + " | ".join(perturbations) + " |", "|---" * (len(perturbations) + 1) + "|"]
+    shifts = list(dict.fromkeys(s for _, s in cells))
+    lines = ["| variant | " + " | ".join(shifts) + " |", "|---" * (len(shifts) + 1) + "|"]
     for variant in variants:
-        row = []
-        for perturbation in perturbations:
-            values = cells.get((variant, perturbation))
-            if values:
-                mean, std = mean_std(values)
-                row.append(f"{mean:.1f} ± {std:.1f} (n={len(values)})")
-            else:
-                row.append("–")
+        row = [cell_text(list(cells.get((variant, shift), {}).values())) for shift in shifts]
         lines.append(f"| {variant} | " + " | ".join(row) + " |")
-    table = "\n".join(lines)
-    results.with_suffix(".md").write_text(table + "\n")
+    return "\n".join(lines)
 
-    figure, axis = plt.subplots(figsize=(1.8 + 1.6 * len(perturbations), 3.5))
+
+def paired_differences(rows: list[dict], candidate: str = CANDIDATE, reference: str = REFERENCE) -> str:
+    """Markdown: per shift, candidate − reference over the seeds both have, mean ± 95 % CI, the
+    interval's ends and each seed's difference."""
+    cells = by_cell(rows)
+    shifts = list(dict.fromkeys(s for _, s in cells))
+    lines = [
+        f"| shift | {reference} | {candidate} − {reference} | 95 % CI | seeds | per seed |",
+        "|---|---|---|---|---|---|",
+    ]
+    for shift in shifts:
+        ours, theirs = cells.get((candidate, shift), {}), cells.get((reference, shift), {})
+        seeds = sorted(set(ours) & set(theirs))
+        if not seeds:
+            continue
+        differences = [ours[s] - theirs[s] for s in seeds]
+        mean, half = ci95(differences)
+        interval = "–" if np.isnan(half) else f"[{mean - half:+.1f}, {mean + half:+.1f}]"
+        lines.append(
+            f"| {shift} | {np.mean([theirs[s] for s in seeds]):.1f} | {mean:+.1f} | {interval} | "
+            f"{len(seeds)} | " + ", ".join(f"{d:+.1f}" for d in differences) + " |"
+        )
+    return "\n".join(lines)
+
+
+def robustness_curve(rows: list[dict], figure_path: Path) -> Path:
+    """Success against the graded shift's strength (`none` is strength 0): one line and 95 % CI
+    band per variant."""
+    graded = [r for r in rows if r["perturbation"] in ("none", "position_widened")]
+    series = defaultdict(lambda: defaultdict(list))
+    for row in graded:
+        series[row["variant"]][row["strength"]].append(row["overall_success"])
+    figure, axis = plt.subplots(figsize=(5.5, 3.5))
+    for variant, points in series.items():
+        strengths = sorted(points)
+        means, halves = zip(*(ci95(points[s]) for s in strengths), strict=True)
+        means, halves = np.array(means), np.nan_to_num(np.array(halves))
+        counts = sorted({len(points[s]) for s in strengths})
+        (line,) = axis.plot(strengths, means, marker="o", label=f"{variant} (n={'-'.join(map(str, counts))})")
+        axis.fill_between(strengths, means - halves, means + halves, color=line.get_color(), alpha=0.2)
+    axis.set_xlabel("position shift strength s (start range widened by s × its width per side)")
+    axis.set_ylabel("success (%), mean and 95 % CI")
+    axis.set_title("Meta-World (3 tasks): success under graded position shifts")
+    axis.set_ylim(bottom=0)
+    axis.legend(fontsize=8)
+    figure.savefig(figure_path, dpi=120, bbox_inches="tight")
+    plt.close(figure)
+    return figure_path
+
+
+def ablation_plot(rows: list[dict], figure_path: Path) -> Path:
+    cells = by_cell(rows)
+    variants = list(dict.fromkeys(v for v, _ in cells))
+    shifts = list(dict.fromkeys(s for _, s in cells))
+    figure, axis = plt.subplots(figsize=(1.8 + 1.6 * len(shifts), 3.5))
     width = 0.8 / len(variants)
     for i, variant in enumerate(variants):
-        stats = [mean_std(cells.get((variant, p), [np.nan])) for p in perturbations]
+        summary = [
+            ci95(list(cells[(variant, s)].values())) if (variant, s) in cells else (np.nan, 0) for s in shifts
+        ]
         axis.bar(
-            np.arange(len(perturbations)) + (i - (len(variants) - 1) / 2) * width,
-            [m for m, _ in stats],
+            np.arange(len(shifts)) + (i - (len(variants) - 1) / 2) * width,
+            [m for m, _ in summary],
             width,
-            yerr=[s for _, s in stats],
+            yerr=np.nan_to_num([h for _, h in summary]),
             capsize=3,
             label=variant,
         )
-    axis.set_xticks(np.arange(len(perturbations)), perturbations)
-    axis.set_ylabel("success (%), mean ± std over seeds")
+    axis.set_xticks(np.arange(len(shifts)), shifts)
+    axis.set_ylabel("success (%), mean and 95 % CI over seeds")
     axis.set_title("Meta-World (3 tasks): CR and its ablations")
     axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1))
-    figure.savefig(results.with_suffix(".png"), dpi=120, bbox_inches="tight")
+    figure.savefig(figure_path, dpi=120, bbox_inches="tight")
     plt.close(figure)
-    return table
+    return figure_path
 
 
 def render_reusability(results: Path = REUSABILITY) -> str:
     """Markdown table: each consumer's flow-matching error from each code source, mean over
     seeds; variants in order of appearance, the teacher before the student."""
     rows = defaultdict(list)
-    for line in results.read_text().splitlines():
-        if line.strip():
-            row = json.loads(line)
-            rows[(row["variant"], row["consumer"])].append(row)
+    for row in read_rows(results):
+        rows[(row["variant"], row["consumer"])].append(row)
     lines = ["| variant (consumer) | student z | shuffled z | z = 0 | seeds |", "|---|---|---|---|---|"]
     variants = list(dict.fromkeys(variant for variant, _ in rows))
     for variant, consumer in sorted(rows, key=lambda key: (variants.index(key[0]), key[1] != "teacher")):
@@ -90,12 +166,36 @@ def render_reusability(results: Path = REUSABILITY) -> str:
         lines.append(
             f"| {variant} ({consumer}) | " + " | ".join(f"{m:.4f}" for m in means) + f" | {len(runs)} |"
         )
-    table = "\n".join(lines)
-    results.with_suffix(".md").write_text(table + "\n")
-    return table
+    return "\n".join(lines)
+
+
+def write_section(readme: Path, name: str, text: str) -> None:
+    """Replace what stands between `<!-- name -->` and `<!-- /name -->` in readme with text."""
+    begin, end = f"<!-- {name} -->", f"<!-- /{name} -->"
+    content = readme.read_text()
+    if begin not in content or end not in content:
+        raise ValueError(f"{readme} has no {begin} ... {end} section to write the {name} table into")
+    head, rest = content.split(begin, 1)
+    readme.write_text(f"{head}{begin}\n{text}\n{end}{rest.split(end, 1)[1]}")
+
+
+def render_all(readme: Path = README) -> str:
+    """Every table and plot of the grids that have results, written into readme's sections."""
+    written = []
+    if EVIDENCE_RESULTS.exists():
+        rows = read_rows(EVIDENCE_RESULTS)
+        tables = success_table(rows) + "\n\n" + paired_differences(rows)
+        robustness_curve(rows, EVIDENCE_RESULTS.with_suffix(".png"))
+        write_section(readme, "evidence", tables)
+        written.append(tables)
+    rows = read_rows(RESULTS)
+    table = success_table(rows)
+    ablation_plot(rows, RESULTS.with_suffix(".png"))
+    write_section(readme, "ablations", table)
+    reusability = render_reusability()
+    write_section(readme, "reusability", reusability)
+    return "\n\n".join([*written, table, reusability])
 
 
 if __name__ == "__main__":
-    print(render(Path(sys.argv[1]) if len(sys.argv) > 1 else RESULTS))
-    if len(sys.argv) == 1 and REUSABILITY.exists():
-        print(render_reusability())
+    print(render_all())

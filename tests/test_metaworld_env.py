@@ -11,15 +11,23 @@ from lerobot.envs.factory import make_env_config
 from lerobot.envs.utils import preprocess_observation
 
 from lerobot_policy_cr.envs.configuration_metaworld import CRMetaworldEnvConfig
-from lerobot_policy_cr.envs.metaworld_env import HELD_OUT_VARIANTS, PARAPHRASES, CRMetaworldEnv, draw_outside
+from lerobot_policy_cr.envs.metaworld_env import (
+    HELD_OUT_VARIANTS,
+    PARAPHRASES,
+    CRMetaworldEnv,
+    draw_outside,
+    draw_widened,
+)
 from lerobot_policy_cr.tiny_tokenizer import PACKAGED_TOKENIZER, load_tokenizer
 
 sys.path.insert(0, str(EXAMPLES))
 TASK = "button-press-v3"
 
 
-def start(perturbation: str, seed: int, task: str = TASK, size: int = 32):
-    env = CRMetaworldEnv(task, perturbation=perturbation, observation_height=size, observation_width=size)
+def start(perturbation: str, seed: int, task: str = TASK, size: int = 32, strength: float = 0.0):
+    env = CRMetaworldEnv(
+        task, perturbation=perturbation, observation_height=size, observation_width=size, strength=strength
+    )
     observation, _ = env.reset(seed=seed)
     result = observation, env._env._last_rand_vec.copy(), env
     env.close()
@@ -39,6 +47,12 @@ def test_config_is_a_registered_env_type_with_the_requested_size():
         CRMetaworldEnvConfig(perturbation="rotation")
     with pytest.raises(ValueError, match="env.perturbation='task' has no entry for task 'assembly-v3'"):
         CRMetaworldEnv("assembly-v3", perturbation="task")
+    with pytest.raises(ValueError, match="env.strength=0.2 applies to the graded perturbations"):
+        CRMetaworldEnvConfig(perturbation="position", strength=0.2)
+    with pytest.raises(ValueError, match="env.strength must be >= 0"):
+        CRMetaworldEnvConfig(perturbation="position_widened", strength=-0.1)
+    config = make_env_config("cr_metaworld", perturbation="position_widened", strength=0.25)
+    assert config.gym_kwargs["strength"] == 0.25
 
 
 def test_vector_envs_per_task_with_size_limit_and_lerobot_keys():
@@ -79,6 +93,32 @@ def test_draw_outside_leaves_every_randomised_coordinate_outside_and_within_the_
         assert np.all((column >= lo - 0.5 * (hi - lo)) & (column <= hi + 0.5 * (hi - lo)))
         assert (column < lo).any() and (column > hi).any()  # both sides are drawn
     assert np.all(points[:, 1] == 1.0)  # not randomised in training: unchanged
+
+
+def test_draw_widened_fills_the_widened_range_and_leaves_fixed_coordinates():
+    rng = np.random.default_rng(0)
+    low, high = np.array([0.0, 1.0, -2.0]), np.array([1.0, 1.0, 2.0])
+    points = np.stack([draw_widened(rng, low, high, 0.25) for _ in range(2000)])
+    for d, (lo, hi) in ((0, (0.0, 1.0)), (2, (-2.0, 2.0))):
+        column, pad = points[:, d], 0.25 * (hi - lo)
+        assert column.min() >= lo - pad and column.max() <= hi + pad
+        assert column.min() < lo - 0.9 * pad and column.max() > hi + 0.9 * pad  # reaches both edges
+        # uniform over a range 1.5 times as wide: a third of the draws fall outside [lo, hi]
+        assert abs(np.mean((column < lo) | (column > hi)) - 1 / 3) < 0.04
+    assert np.all(points[:, 1] == 1.0)
+
+
+def test_position_widened_at_strength_zero_is_none_and_grows_outward():
+    plain, vec_none, _ = start("none", seed=5)
+    same, vec_zero, _ = start("position_widened", seed=5, strength=0.0)
+    np.testing.assert_array_equal(vec_none, vec_zero)
+    np.testing.assert_array_equal(plain["pixels"], same["pixels"])
+    _, vec_wide, env = start("position_widened", seed=5, strength=0.5)
+    space = env._env._random_reset_space
+    centre, half = (space.high + space.low) / 2, (space.high - space.low) / 2
+    varied = half > 0
+    # the same uniform draw, stretched about the centre of the range by (1 + 2 s)
+    np.testing.assert_allclose((vec_wide - centre)[varied], 2.0 * (vec_zero - centre)[varied], atol=1e-9)
 
 
 def test_position_starts_outside_the_training_range():

@@ -42,24 +42,65 @@ def test_latent_trajectories_follow_rollouts_and_pca_finds_the_varying_axis(tmp_
     assert plot_latent_trajectories({"a": codes, "b": codes}, tmp_path / "z.png").stat().st_size > 0
 
 
-def test_ablation_report_is_mean_and_sample_std_over_seeds(tmp_path):
-    from render_ablations import render
+def grid_rows(cells):
+    return [
+        {"variant": v, "seed": s, "perturbation": p, "strength": x, "overall_success": y}
+        for v, s, p, x, y in cells
+    ]
 
-    results = tmp_path / "grid.jsonl"
-    rows = [("full", 1, "none", 40.0), ("full", 2, "none", 20.0), ("no_thoughts", 1, "none", 10.0),
-            ("full", 1, "position", 5.0)]  # fmt: skip
-    results.write_text(
-        "".join(
-            json.dumps({"variant": v, "seed": s, "perturbation": p, "overall_success": x}) + "\n"
-            for v, s, p, x in rows
-        )
-    )
-    table = render(results).splitlines()
-    assert table[2] == "| full | 30.0 ± 14.1 (n=2) | 5.0 ± 0.0 (n=1) |"
-    assert table[3] == "| no_thoughts | 10.0 ± 0.0 (n=1) | – |"
-    assert results.with_suffix(".png").exists() and results.with_suffix(".md").read_text().startswith(
-        "| variant"
-    )
+
+def test_success_table_is_the_mean_and_95_percent_t_interval_over_seeds():
+    from render_ablations import ci95, success_table
+
+    rows = grid_rows([("full", 1, "none", 0.0, 40.0), ("full", 2, "none", 0.0, 20.0),
+                      ("full", 3, "none", 0.0, 30.0), ("no_thoughts", 1, "none", 0.0, 10.0),
+                      ("full", 1, "position_widened", 0.2, 5.0)])  # fmt: skip
+    # mean 30, s = 10, t(0.975, 2) = 4.3027: half-width 4.3027 * 10 / sqrt(3) = 24.84
+    mean, half = ci95([40.0, 20.0, 30.0])
+    assert mean == 30.0 and half == pytest.approx(24.841, abs=1e-3)
+    table = success_table(rows).splitlines()
+    assert table[0] == "| variant | none | widened 0.2 |"
+    assert table[2] == "| full | 30.0 ± 24.8 (n=3) | 5.0 ± – (n=1) |"
+    assert table[3] == "| no_thoughts | 10.0 ± – (n=1) | – |"
+
+
+def test_paired_difference_is_a_t_interval_over_the_seeds_both_variants_have():
+    from render_ablations import paired_differences
+
+    rows = grid_rows([("pi05_like", 1, "none", 0.0, 50.0), ("full", 1, "none", 0.0, 60.0),
+                      ("pi05_like", 2, "none", 0.0, 40.0), ("full", 2, "none", 0.0, 40.0),
+                      ("pi05_like", 3, "none", 0.0, 30.0), ("full", 3, "none", 0.0, 50.0),
+                      ("full", 4, "none", 0.0, 99.0)])  # fmt: skip
+    # differences +10, 0, +20 (seed 4 has no pair): mean 10, s = 10, half-width 24.84
+    lines = paired_differences(rows).splitlines()
+    assert lines[2] == "| none | 40.0 | +10.0 | [-14.8, +34.8] | 3 | +10.0, +0.0, +20.0 |"
+
+
+def test_robustness_curve_and_sections_are_written(tmp_path):
+    from render_ablations import robustness_curve, write_section
+
+    rows = grid_rows([(v, s, p, x, 10.0 * s + x * 10) for v in ("full", "pi05_like") for s in (1, 2)
+                      for p, x in (("none", 0.0), ("position_widened", 0.1), ("position_widened", 0.3))])  # fmt: skip
+    assert robustness_curve(rows, tmp_path / "curve.png").stat().st_size > 0
+    readme = tmp_path / "README.md"
+    readme.write_text("# head\n<!-- evidence -->\nold\n<!-- /evidence -->\ntail\n")
+    write_section(readme, "evidence", "| new |")
+    assert readme.read_text() == "# head\n<!-- evidence -->\n| new |\n<!-- /evidence -->\ntail\n"
+    with pytest.raises(ValueError, match="no <!-- memory --> ... <!-- /memory --> section"):
+        write_section(readme, "memory", "x")
+
+
+def test_evidence_grid_pairs_seeds_and_names_each_shift():
+    from metaworld_ablations import EVIDENCE, STRENGTHS, evidence_cells, ungraded_strength
+
+    cells = evidence_cells()
+    first = cells[: 2 * (1 + len(STRENGTHS))]
+    assert {c[1] for c in first} == {1} and {c[0] for c in first} == set(EVIDENCE)
+    assert [c[2:] for c in first[: 1 + len(STRENGTHS)]] == [("none", 0.0)] + [
+        ("position_widened", s) for s in STRENGTHS
+    ]
+    assert len(set(cells)) == len(cells)
+    assert [ungraded_strength(p) for p in ("none", "position", "object")] == [0.0, 0.5, 1.0]
 
 
 def test_reusability_report_averages_each_code_source_over_seeds(tmp_path):

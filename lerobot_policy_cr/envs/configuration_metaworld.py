@@ -7,7 +7,12 @@ episode limit is a field, and one LIBERO-PRO-style perturbation family is chosen
 
 - `none`: the training distribution (what `examples/record_metaworld.py` records);
 - `position`: object/goal start positions drawn outside the training range (see
-  `metaworld_env.draw_outside`);
+  `metaworld_env.draw_outside`): every randomised coordinate outside at once, however small
+  `position_margin`, so success falls off a cliff rather than grading;
+- `position_widened`: the graded position family. Start positions are drawn uniformly from the
+  training range widened by `strength` × its width on each side (`metaworld_env.draw_widened`):
+  strength 0 is the training distribution (the same episodes as `none`), and a larger strength
+  puts more starts further outside;
 - `object`: every object geom recoloured (colour drawn per episode);
 - `semantic`: a paraphrase of the instruction (`metaworld_env.PARAPHRASES`), which is what the
   policy is sent (unlike LIBERO-PRO's harness, which sends the original: its issues #14/#27);
@@ -25,7 +30,8 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig, _make_vec_env_cls
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
-PERTURBATIONS = ("none", "position", "object", "semantic", "task")
+PERTURBATIONS = ("none", "position", "position_widened", "object", "semantic", "task")
+GRADED = ("position_widened",)  # the perturbations `strength` applies to
 
 
 @EnvConfig.register_subclass("cr_metaworld")
@@ -40,6 +46,8 @@ class CRMetaworldEnvConfig(EnvConfig):
     # Fraction of each randomised coordinate's training range added on both sides; `position`
     # draws start positions in that band, outside the training range.
     position_margin: float = 0.5
+    # How far a graded perturbation (`GRADED`) moves from the training distribution (0: not at all).
+    strength: float = 0.0
     camera_name: str = "corner2"
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,))}
@@ -57,6 +65,13 @@ class CRMetaworldEnvConfig(EnvConfig):
             raise ValueError(f"env.episode_length must be >= 1, got {self.episode_length}")
         if self.position_margin <= 0:
             raise ValueError(f"env.position_margin must be > 0, got {self.position_margin}")
+        if self.strength < 0:
+            raise ValueError(f"env.strength must be >= 0, got {self.strength}")
+        if self.strength and self.perturbation not in GRADED:
+            raise ValueError(
+                f"env.strength={self.strength} applies to the graded perturbations {GRADED}, not to "
+                f"env.perturbation={self.perturbation!r}: drop it or choose a graded perturbation"
+            )
         self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(4,))
         self.features["pixels/top"] = PolicyFeature(
             type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3)
@@ -74,6 +89,7 @@ class CRMetaworldEnvConfig(EnvConfig):
             "observation_height": self.observation_height,
             "observation_width": self.observation_width,
             "position_margin": self.position_margin,
+            "strength": self.strength,
             "camera_name": self.camera_name,
         }
 

@@ -57,6 +57,16 @@ def draw_outside(rng: np.random.Generator, low: np.ndarray, high: np.ndarray, ma
     return np.where(width > 0, point, low)
 
 
+def draw_widened(rng: np.random.Generator, low: np.ndarray, high: np.ndarray, strength: float) -> np.ndarray:
+    """A point drawn uniformly from [low, high] widened by strength·(high-low) on each side.
+
+    strength = 0 is the training distribution, draw for draw (`rng.uniform(low, high)`).
+    Coordinates with low == high (not randomised in training) keep their value.
+    """
+    width = high - low
+    return rng.uniform(low - strength * width, high + strength * width)
+
+
 class CRMetaworldEnv(MetaworldEnv):
     def __init__(
         self,
@@ -66,6 +76,7 @@ class CRMetaworldEnv(MetaworldEnv):
         observation_height: int = 64,
         observation_width: int = 64,
         position_margin: float = 0.5,
+        strength: float = 0.0,
         camera_name: str = "corner2",
     ):
         task = task.replace("metaworld-", "")
@@ -90,6 +101,7 @@ class CRMetaworldEnv(MetaworldEnv):
         self.trained_task = task
         self.perturbation = perturbation
         self.position_margin = position_margin
+        self.strength = strength
         self._max_episode_steps = episode_length
         if perturbation == "semantic":
             self.task_description = PARAPHRASES[task]
@@ -129,6 +141,8 @@ class CRMetaworldEnv(MetaworldEnv):
         space = self._env._random_reset_space
         if self.perturbation == "position":
             start = draw_outside(self._rng, space.low, space.high, self.position_margin)
+        elif self.perturbation == "position_widened":
+            start = draw_widened(self._rng, space.low, space.high, self.strength)
         else:
             start = self._rng.uniform(space.low, space.high)
         self._env._last_rand_vec = start
