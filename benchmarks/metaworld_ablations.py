@@ -55,8 +55,11 @@ VARIANTS = {
     "random_wae_init": ["--policy.wae_near_identity_init=false"],
 }
 # The graded position family (`--env.perturbation=position_widened --env.strength=s`); strength 0
-# is `none`, draw for draw. Fixed after calibration (CALIBRATION): see `calibrated strengths`.
-STRENGTHS = (0.1, 0.2, 0.3)
+# is `none`, draw for draw. Calibrated on seed 1 (CALIBRATION, 10 episodes per task): pi05_like
+# scored 53 / 40 / 37 / 30 / 27 / 10 % at s = 0 / 0.1 / 0.2 / 0.3 / 0.5 / 1, full 77 / 73 / 63 /
+# 50 / 37 / 17 %. So 0.2 is where pi05_like is nearest 35 % (the shift whose paired CI
+# sets the number of seeds), 0.5 is the middle of its fall and 1 is its floor.
+STRENGTHS = (0.2, 0.5, 1.0)
 EVIDENCE = ("pi05_like", "full")  # the paired comparison, its reference first
 SECOND_TIER = ("no_thoughts", "no_gaussian_latent", "random_wae_init")
 LEGACY = ("position", "object", "semantic", "task")  # ungraded: strength = ungraded_strength()
@@ -281,6 +284,9 @@ def main():
         print(render_all())
         return
     os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault(
+        "LP_NUM_THREADS", "1"
+    )  # one Mesa render thread per env: see benchmarks/README.md, "eval cost"
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     out = Path(args.out or f"outputs/{args.grid}")
     if args.calibrate:

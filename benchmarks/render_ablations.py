@@ -25,6 +25,7 @@ HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "metaworld_ablations.jsonl"
 EVIDENCE_RESULTS = RESULTS.with_name("metaworld_evidence.jsonl")
 REUSABILITY = RESULTS.with_name("metaworld_reusability.jsonl")
+CALIBRATION = RESULTS.with_name("shift_calibration.jsonl")
 README = HERE / "README.md"
 REFERENCE, CANDIDATE = "pi05_like", "full"
 
@@ -188,6 +189,10 @@ def render_all(readme: Path = README) -> str:
         robustness_curve(rows, EVIDENCE_RESULTS.with_suffix(".png"))
         write_section(readme, "evidence", tables)
         written.append(tables)
+    if CALIBRATION.exists():
+        calibration = success_table(read_rows(CALIBRATION))
+        write_section(readme, "calibration", calibration)
+        written.append(calibration)
     rows = read_rows(RESULTS)
     table = success_table(rows)
     ablation_plot(rows, RESULTS.with_suffix(".png"))
