@@ -34,6 +34,7 @@ from torch.utils.weak import WeakIdKeyDictionary
 
 sys.path.insert(0, str(Path(__file__).parent))
 from benchmark_cr import CRRunner, Pi05Baseline, cr_config, make_batch
+from render_ablations import write_section
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from peft import LoraConfig
 from torch.nn.functional import pad
@@ -200,7 +201,8 @@ def main():
             {"command": "python benchmarks/memory_cr.py", "rows": list(rows.values()), **report}, indent=2
         )
     )
-    print(f"\nwrote {output}")
+    write_section(Path(__file__).with_name("README.md"), "memory", report["table_markdown"])
+    print(f"\nwrote {output} and the table of benchmarks/README.md")
 
 
 def summary(rows: dict[tuple, dict]) -> dict:

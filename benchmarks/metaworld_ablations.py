@@ -10,7 +10,8 @@ command again. Two grids:
   same seed (the same data order) at one commit, at `none` and at the graded position shifts
   `STRENGTHS`, seed by seed; then the second tier (`SECOND_TIER`) at the same cells;
 - `ablations` (RESULTS): the ablation grid of issues 1-13, `none` and the ungraded families.
-Run two processes on different seeds with OMP_NUM_THREADS=1 each (2 cores).
+Run two processes on different seeds with OMP_NUM_THREADS=1 each (2 cores): each trains a
+variant in ~5 min and evaluates a cell in ~2.5-4 min (benchmarks/README.md, "What a cell costs").
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_ablations.py --seeds 1   # fill
     python benchmarks/metaworld_ablations.py --calibrate --variants pi05_like --seeds 1 \
@@ -286,7 +287,7 @@ def main():
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault(
         "LP_NUM_THREADS", "1"
-    )  # one Mesa render thread per env: see benchmarks/README.md, "eval cost"
+    )  # one Mesa render thread per env: see benchmarks/README.md, "What a cell costs"
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     out = Path(args.out or f"outputs/{args.grid}")
     if args.calibrate:

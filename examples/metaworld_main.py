@@ -122,7 +122,7 @@ def main():
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault(
         "LP_NUM_THREADS", "1"
-    )  # one Mesa render thread per env: see benchmarks/README.md, "eval cost"
+    )  # one Mesa render thread per env: see benchmarks/README.md, "What a cell costs"
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from reasoning_plot import plot_latent_trajectories
     from record_metaworld import record

@@ -118,3 +118,7 @@ class CRPaliGemmaWithExpert(PaliGemmaWithExpertModel):
         self.gemma_expert.model.embed_tokens = None
         self.to_bfloat16_for_selected_params(precision)
         self._set_requires_grad()
+        # No loss of π0.5's or CR's reads a language-model head (at π0.5 size 0.79 G parameters
+        # that never get a gradient): frozen, the EMA teacher shares them instead of copying them.
+        for head in (self.paligemma.lm_head, self.gemma_expert.lm_head):
+            head.requires_grad_(False)

@@ -85,13 +85,21 @@ def teacher_state(ema: EMA) -> dict[str, Tensor]:
 
 
 # ------------------------------------------------------------------------------------ reading
-def load_teacher(ema: EMA, teacher_file: str, device: str) -> None:
+def load_teacher(ema: EMA, teacher_file: str, device: str, shared: dict[str, Tensor]) -> None:
     """Put teacher.safetensors into the teacher `ema` updates: its weights and residuals must be
-    exactly those of the parameters that train now."""
+    exactly those of the parameters that train now. A file written before the language-model
+    heads were frozen also holds them: accepted where they equal the student's (`shared`, what
+    the teacher shares with it), as an untrained head does."""
     state = load_file(teacher_file, device=device)
     residuals = {k.removeprefix(EMA_RESIDUAL): v for k, v in state.items() if k.startswith(EMA_RESIDUAL)}
     weights = {k: v for k, v in state.items() if not k.startswith(EMA_RESIDUAL)}
     trained = ema.trained_state()
+    for name in [k for k in weights if k not in trained and k.endswith("lm_head.weight") and k in shared]:
+        if torch.equal(weights[name], shared[name]):
+            logging.info(
+                "%s holds %s, which the teacher now shares with the student (equal)", teacher_file, name
+            )
+            weights.pop(name), residuals.pop(name, None)
     if set(weights) != set(trained):
         raise KeyError(
             f"{teacher_file} does not hold the teacher of the parameters that train now "
@@ -116,17 +124,29 @@ def load_policy(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwa
         return load_adapter_checkpoint(policy_class, name_or_path, config, hub_kwargs, policy_kwargs)
     policy = policy_class(config, **policy_kwargs)
     state = load_file(checkpoint_file(name_or_path, STUDENT_FILE, hub_kwargs, required=True))
-    state = policy._fix_pytorch_state_dict_keys(state, config)  # π0.5's key fixes
+    load_student_state(policy, state, name_or_path)
+    if config.verification_enabled:
+        policy._teacher_file = checkpoint_file(name_or_path, TEACHER_FILE, hub_kwargs, required=False)
+    return policy
+
+
+def load_student_state(policy, state: dict[str, Tensor], source) -> list[str]:
+    """A model.safetensors state (CR's, or π0.5's in LeRobot's or openpi's key names) into the
+    policy's student, strictly; returns the CR-only keys a π0.5 state lacked (logged).
+
+    π0.5's own key fixes run first (`_fix_pytorch_state_dict_keys`): among them the VLM's token
+    embedding, which `lerobot/pi05_base` does not store (openpi's converter keeps one name per
+    tied tensor), is copied from `paligemma.lm_head`.
+    """
+    state = policy._fix_pytorch_state_dict_keys(state, policy.config)
     state = {k if k.startswith(("model.", *POLICY_BUFFERS)) else f"model.{k}": v for k, v in state.items()}
     from_pi05 = not any(k.startswith(CR_ONLY_KEYS) for k in state)
     missing = load_state_dict_strictly(
         policy, state, allowed_missing=CR_ONLY_KEYS if from_pi05 else (), exclude=("teacher.",)
     )
     if missing:
-        logging.info("Warm start from π0.5 %s: new CR modules %s", name_or_path, sorted(missing))
-    if config.verification_enabled:
-        policy._teacher_file = checkpoint_file(name_or_path, TEACHER_FILE, hub_kwargs, required=False)
-    return policy
+        logging.info("Warm start from π0.5 %s: new CR modules %s", source, sorted(missing))
+    return missing
 
 
 def load_adapter_checkpoint(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwargs: dict):

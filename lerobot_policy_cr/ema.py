@@ -17,9 +17,10 @@ CHUNK = 2**24
 
 
 def teacher_copy(student: nn.Module) -> nn.Module:
-    """A frozen deep copy of `student` whose parameters that do not train (requires_grad=False:
-    `freeze_vision_encoder`, `train_expert_only`, a LoRA base) are the student's own tensors: the
-    EMA of a constant is that constant, so the teacher costs one copy of what trains."""
+    """A frozen deep copy of `student` whose parameters that do not train (requires_grad=False: the
+    language-model heads, `freeze_vision_encoder`, `train_expert_only`, a LoRA base) are the
+    student's own tensors: the EMA of a constant is that constant, so the teacher costs one copy
+    of what trains."""
     shared = {id(p): p for p in student.parameters() if not p.requires_grad}
     teacher = copy.deepcopy(student, memo=shared).requires_grad_(False)
     for parameter in teacher.parameters():

@@ -376,7 +376,8 @@ class CRPolicy(PI05Policy):
             ema = EMA(teacher, self.model)
             if self._teacher_file is not None:
                 device = str(next(teacher.parameters()).device)
-                load_teacher(ema, self._teacher_file, device)
+                shared = {n: p for n, p in self.model.named_parameters() if not p.requires_grad}
+                load_teacher(ema, self._teacher_file, device, shared)
             self.teacher, self._ema = teacher, ema
         return self.teacher
 

@@ -7,6 +7,7 @@ from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
 
 from lerobot_policy_cr import CRConfig
+from lerobot_policy_cr.checkpoints import CR_ONLY_KEYS, load_student_state
 from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy
 from tiny import tiny_batch, tiny_config, train_steps
 
@@ -121,6 +122,29 @@ def test_full_size_student_has_exactly_pi05_weights_plus_the_thought_interface()
     assert {k: s for k, s in cr_shapes.items() if k not in thought_keys} == pi05_shapes
     assert cr_shapes["thoughts.slot_queries"] == (2, 2048)
     assert cr_shapes["thoughts.encoder.2.weight"] == (128, 2048)
+
+
+def test_the_key_set_of_lerobot_pi05_base_warm_starts_strictly_at_full_size():
+    """lerobot/pi05_base's model.safetensors (on meta tensors) has π0.5's keys without the VLM's
+    token embedding: π0.5's key fix copies it from paligemma.lm_head; nothing else may be missing."""
+    embedding = "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"
+    config = tiny_config(
+        paligemma_variant="gemma_2b", action_expert_variant="gemma_300m", tokenizer_name=None,
+        image_resolution=(224, 224), vocab_size=257152,
+    )  # fmt: skip
+    config.device = "meta"  # LeRobot's device check knows no meta
+    with torch.device("meta"):
+        pi05 = PI05Pytorch(PI05Config(chunk_size=16, n_action_steps=16))
+        policy = CRPolicy(config)
+    state = {f"model.{k}": v for k, v in pi05.state_dict().items()}
+    assert embedding in state
+    state.pop(embedding)
+    missing = load_student_state(policy, dict(state), "lerobot/pi05_base")
+    assert missing and all(k.startswith(CR_ONLY_KEYS) for k in missing)
+    assert "model.thoughts.slot_queries" in missing and embedding not in missing
+    state.pop("model.paligemma_with_expert.gemma_expert.lm_head.weight")
+    with pytest.raises(KeyError, match="gemma_expert.lm_head"):
+        load_student_state(policy, state, "lerobot/pi05_base")
 
 
 def test_saved_config_round_trips_with_portable_names(tmp_path):

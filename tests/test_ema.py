@@ -92,6 +92,55 @@ def test_frozen_parameters_are_shared_and_only_trained_ones_are_saved(tmp_path):
                if not p.requires_grad)  # fmt: skip
 
 
+def test_the_teacher_shares_every_parameter_no_loss_reaches_and_those_never_change():
+    """The language-model heads get no gradient from any loss: shared with the student, not copied;
+    every parameter the teacher copies gets a gradient, and no shared one ever does or moves."""
+    policy = make_policy()
+    student, teacher = dict(policy.model.named_parameters()), dict(policy.teacher.named_parameters())
+    shared = {n for n in student if teacher[n] is student[n]}
+    assert {n for n in shared if n.endswith("lm_head.weight")} == {
+        "paligemma_with_expert.paligemma.lm_head.weight",
+        "paligemma_with_expert.gemma_expert.lm_head.weight",
+    }
+    before = {n: student[n].detach().clone() for n in shared}
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    batch = tiny_batch(policy.config)
+    for _ in range(2):
+        loss, _ = policy(batch)
+        loss.backward()
+        assert all(student[n].grad is None for n in shared)
+        assert all(student[n].grad is not None for n in student if n not in shared), [
+            n for n in student if n not in shared and student[n].grad is None
+        ]
+        optimizer.step()
+        optimizer.zero_grad()
+        policy.update()
+    assert all(torch.equal(student[n], before[n]) for n in shared)
+
+
+def test_a_teacher_file_that_still_holds_the_untrained_heads_resumes(tmp_path):
+    from safetensors.torch import save_file
+
+    policy = make_policy()
+    policy.save_pretrained(tmp_path)
+    saved = load_file(tmp_path / "teacher.safetensors")
+    heads = {
+        n: p.detach().clone() for n, p in policy.model.named_parameters() if n.endswith("lm_head.weight")
+    }
+    save_file(saved | heads, tmp_path / "teacher.safetensors")  # as written before the heads were frozen
+    loaded = CRPolicy.from_pretrained(tmp_path)
+    loaded.train()
+    loaded(tiny_batch(loaded.config))
+    for name, value in policy._ema.trained_state().items():
+        assert torch.equal(loaded._ema.trained_state()[name], value)
+    heads["paligemma_with_expert.paligemma.lm_head.weight"] += 1.0  # a head that differs is not the student's
+    save_file(saved | heads, tmp_path / "teacher.safetensors")
+    loaded = CRPolicy.from_pretrained(tmp_path)
+    loaded.train()
+    with pytest.raises(KeyError, match="unexpected.*paligemma.lm_head"):
+        loaded(tiny_batch(loaded.config))
+
+
 @pytest.mark.parametrize("dtype", ["bfloat16", "float32"])
 def test_resume_continues_the_teacher_and_its_residuals_exactly(tmp_path, dtype):
     policy = make_policy(dtype=dtype)

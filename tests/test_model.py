@@ -164,7 +164,8 @@ def test_verify_loss_reaches_the_student_only_through_z():
     )  # the teacher decodes with its own psi_bar
     assert policy.model.action_out_proj.weight.grad is None  # the student's expert is not on its path
     optimised = {id(p) for p in policy.get_optim_params()}
-    assert not optimised & {id(p) for p in policy.teacher.parameters()}
+    shared = {id(p) for p in policy.model.parameters() if not p.requires_grad}  # the frozen heads
+    assert not optimised & ({id(p) for p in policy.teacher.parameters()} - shared)
 
 
 def test_teacher_exists_only_once_the_policy_trains():
