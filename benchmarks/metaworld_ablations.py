@@ -33,6 +33,8 @@ sys.path.insert(0, str(ROOT / "examples"))
 
 from metaworld_main import TASKS, eval_flags, lerobot, train_flags
 
+from lerobot_policy_cr.envs.configuration_metaworld import GRADED
+
 RESULTS = ROOT / "benchmarks" / "results" / "metaworld_ablations.jsonl"
 EVIDENCE_RESULTS = ROOT / "benchmarks" / "results" / "metaworld_evidence.jsonl"
 CALIBRATION = ROOT / "benchmarks" / "results" / "shift_calibration.jsonl"
@@ -144,7 +146,7 @@ def evaluate(checkpoint: Path, eval_dir: Path, perturbation: str, strength: floa
     shutil.rmtree(eval_dir, ignore_errors=True)
     start = time.time()
     flags = eval_flags(checkpoint, eval_dir, TASKS, perturbation, episodes, episodes)
-    lerobot("lerobot-eval", *flags, *([f"--env.strength={strength}"] if strength else []))
+    lerobot("lerobot-eval", *flags, *([f"--env.strength={strength}"] if perturbation in GRADED else []))
     info = json.loads((eval_dir / "eval_info.json").read_text())
     return {
         "success": {task: group["pc_success"] for task, group in info["per_group"].items()},
@@ -157,22 +159,29 @@ def evaluate(checkpoint: Path, eval_dir: Path, perturbation: str, strength: floa
     }
 
 
-def run_cell(
-    out: Path, variant: str, seed: int, perturbation: str, strength: float, steps: int, episodes: int
-) -> dict:
-    checkpoint = train_variant(out, variant, seed, steps)
-    eval_dir = out / f"{variant}-seed{seed}" / f"eval-{perturbation}-{strength:g}"
+def cell_row(
+    checkpoint: Path, eval_dir: Path, variant: str, seed: int, perturbation: str, strength, episodes
+):
+    """Evaluate a trained checkpoint and return the row: the cell, its success fields, the commit
+    the checkpoint was trained at (`train_variant`) and the commit evaluating it."""
     return {
         "variant": variant,
         "seed": seed,
         "perturbation": perturbation,
         "strength": strength,
         **evaluate(checkpoint, eval_dir, perturbation, strength, episodes),
-        "train_steps": steps,
-        "train_flags": VARIANTS[variant],
-        "train_commit": (checkpoint.parents[3] / "train_commit").read_text().strip(),
+        "train_commit": (eval_dir.parent / "train_commit").read_text().strip(),
         "commit": git_commit(),
     }
+
+
+def run_cell(
+    out: Path, variant: str, seed: int, perturbation: str, strength: float, steps: int, episodes: int
+) -> dict:
+    checkpoint = train_variant(out, variant, seed, steps)
+    eval_dir = out / f"{variant}-seed{seed}" / f"eval-{perturbation}-{strength:g}"
+    row = cell_row(checkpoint, eval_dir, variant, seed, perturbation, strength, episodes)
+    return row | {"train_steps": steps, "train_flags": VARIANTS[variant]}
 
 
 def calibrate(out: Path, steps: int, episodes: int, variants: list[str], seeds: list[int], strengths) -> None:
@@ -191,15 +200,7 @@ def calibrate(out: Path, steps: int, episodes: int, variants: list[str], seeds: 
                 if (variant, seed, strength, episodes) in done:
                     continue
                 eval_dir = out / f"{variant}-seed{seed}" / f"calibrate-{strength:g}"
-                row = {
-                    "variant": variant,
-                    "seed": seed,
-                    "perturbation": "position_widened",
-                    "strength": strength,
-                    **evaluate(final, eval_dir, "position_widened", strength, episodes),
-                    "train_commit": (final.parents[3] / "train_commit").read_text().strip(),
-                    "commit": git_commit(),
-                }
+                row = cell_row(final, eval_dir, variant, seed, "position_widened", strength, episodes)
                 append(CALIBRATION, row)
                 print(
                     f"calibrate {variant} seed {seed} s={strength}: {row['overall_success']:.1f}%", flush=True
@@ -285,9 +286,9 @@ def main():
         print(render_all())
         return
     os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault(
-        "LP_NUM_THREADS", "1"
-    )  # one Mesa render thread per env: see benchmarks/README.md, "What a cell costs"
+    # Mesa's software renderer, one thread per context: faster beside a second grid process
+    # (benchmarks/README.md, "What a cell costs").
+    os.environ.setdefault("LP_NUM_THREADS", "1")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     out = Path(args.out or f"outputs/{args.grid}")
     if args.calibrate:

@@ -10,7 +10,6 @@ are not resampled, so the interval is over training seeds only).
     python benchmarks/render_ablations.py    # or: python benchmarks/metaworld_ablations.py --report
 """
 
-import json
 from collections import defaultdict
 from pathlib import Path
 
@@ -19,24 +18,19 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from metaworld_ablations import CALIBRATION, EVIDENCE, EVIDENCE_RESULTS, RESULTS, REUSABILITY
+from metaworld_ablations import rows as read_rows
 from scipy import stats
 
-HERE = Path(__file__).resolve().parent
-RESULTS = HERE / "results" / "metaworld_ablations.jsonl"
-EVIDENCE_RESULTS = RESULTS.with_name("metaworld_evidence.jsonl")
-REUSABILITY = RESULTS.with_name("metaworld_reusability.jsonl")
-CALIBRATION = RESULTS.with_name("shift_calibration.jsonl")
-README = HERE / "README.md"
-REFERENCE, CANDIDATE = "pi05_like", "full"
+from lerobot_policy_cr.envs.configuration_metaworld import GRADED
 
-
-def read_rows(results: Path) -> list[dict]:
-    return [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
+README = Path(__file__).resolve().parent / "README.md"
+REFERENCE, CANDIDATE = EVIDENCE
 
 
 def shift_name(perturbation: str, strength: float) -> str:
     """A column name: the family, and the strength of a graded one."""
-    return perturbation if perturbation != "position_widened" else f"widened {strength:g}"
+    return f"widened {strength:g}" if perturbation in GRADED else perturbation
 
 
 def ci95(values: list[float]) -> tuple[float, float]:
@@ -104,7 +98,7 @@ def paired_differences(rows: list[dict], candidate: str = CANDIDATE, reference: 
 def robustness_curve(rows: list[dict], figure_path: Path) -> Path:
     """Success against the graded shift's strength (`none` is strength 0): one line and 95 % CI
     band per variant."""
-    graded = [r for r in rows if r["perturbation"] in ("none", "position_widened")]
+    graded = [r for r in rows if r["perturbation"] in ("none", *GRADED)]
     series = defaultdict(lambda: defaultdict(list))
     for row in graded:
         series[row["variant"]][row["strength"]].append(row["overall_success"])

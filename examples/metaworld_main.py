@@ -120,9 +120,6 @@ def main():
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault(
-        "LP_NUM_THREADS", "1"
-    )  # one Mesa render thread per env: see benchmarks/README.md, "What a cell costs"
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from reasoning_plot import plot_latent_trajectories
     from record_metaworld import record

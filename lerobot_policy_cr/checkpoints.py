@@ -87,19 +87,18 @@ def teacher_state(ema: EMA) -> dict[str, Tensor]:
 # ------------------------------------------------------------------------------------ reading
 def load_teacher(ema: EMA, teacher_file: str, device: str, shared: dict[str, Tensor]) -> None:
     """Put teacher.safetensors into the teacher `ema` updates: its weights and residuals must be
-    exactly those of the parameters that train now. A file written before the language-model
-    heads were frozen also holds them: accepted where they equal the student's (`shared`, what
-    the teacher shares with it), as an untrained head does."""
+    exactly those of the parameters that train now. A weight of a parameter the teacher shares
+    with the student (`shared`: frozen, e.g. the language-model heads, which files written before
+    they were frozen still hold) is accepted only where it equals the student's."""
     state = load_file(teacher_file, device=device)
     residuals = {k.removeprefix(EMA_RESIDUAL): v for k, v in state.items() if k.startswith(EMA_RESIDUAL)}
     weights = {k: v for k, v in state.items() if not k.startswith(EMA_RESIDUAL)}
     trained = ema.trained_state()
-    for name in [k for k in weights if k not in trained and k.endswith("lm_head.weight") and k in shared]:
+    for name in [k for k in weights if k not in trained and k in shared]:
         if torch.equal(weights[name], shared[name]):
-            logging.info(
-                "%s holds %s, which the teacher now shares with the student (equal)", teacher_file, name
-            )
-            weights.pop(name), residuals.pop(name, None)
+            logging.info("%s holds %s, which the teacher shares with the student (equal)", teacher_file, name)
+            del weights[name]
+            residuals.pop(name, None)
     if set(weights) != set(trained):
         raise KeyError(
             f"{teacher_file} does not hold the teacher of the parameters that train now "

@@ -2,7 +2,6 @@ import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the Hub is unreachable here: fail at once, not after retries
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for the gym envs
-os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's software renderer: one thread per env (3x faster here)
 
 import sys
 from pathlib import Path
