@@ -81,7 +81,7 @@ The repo holds {holds}.
 ```bash
 pip install lerobot_policy_cr
 lerobot-eval --policy.path={repo} --env.type=<env>
-python -m lerobot_policy_cr.policy_server --host=0.0.0.0 --port=8080   # LeRobot async inference
+python -m lerobot_policy_cr.policy_server --policy_path={repo} --device=cuda   # binds loopback: reach it by SSH tunnel
 ```
 
 ## Training
