@@ -3,6 +3,7 @@
     python benchmarks/benchmark_cr.py                     # tiny + bench on CPU, with the scaling grid
     python benchmarks/benchmark_cr.py --sizes full        # π0.5 sizes in bf16 on a GPU
     python benchmarks/benchmark_cr.py --passes            # + time per Gemma pass (prefix, thoughts, Euler)
+    python benchmarks/benchmark_cr.py --compile --sizes bench   # compiled CR / compiled π0.5, beside eager
 
 Figures (median over --repeats after --warmup; on CPU the ratios are medians of ratios of
 models timed in the same round): `infer_s`, `predict_action_chunk` at batch 1
@@ -15,6 +16,9 @@ The π0.5 baseline is LeRobot's own code: `PI05Pytorch.forward` (its joint train
 not known to `get_gemma_config`, so there the same two methods run on a `CRModel` built with
 use_thoughts=false and use_chunk_causal_mask=false, whose modules are exactly π0.5's (the
 tests check key and shape parity at the π0.5 sizes).
+With `--compile` both models run eager and compiled (`compile_model=true`: CR's training pass and
+sampler; π0.5's `forward` and `sample_actions` wrapped as LeRobot's `PI05Pytorch` wraps them),
+inference at batch 1 and a training step, each pair timed in turns; the first call compiles.
 Writes the table to stdout and everything to --output (JSON).
 """
 
@@ -102,13 +106,19 @@ class Pi05Baseline:
         if config.gradient_checkpointing:  # what PI05Policy does: π0.5's own switch, not CR's
             PI05Pytorch.gradient_checkpointing_enable(self.model)
         self.model.to(config.device)
+        self.forward = PI05Pytorch.forward.__get__(self.model)
+        self.sample_actions = PI05Pytorch.sample_actions.__get__(self.model)
+        if config.compile_model:  # what PI05Pytorch.__init__ does with compile_model=true
+            torch.set_float32_matmul_precision("high")
+            self.forward = torch.compile(self.forward, mode=config.compile_mode)
+            self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
         self.optimizer = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=1e-5)
 
     def train_step(self, inputs, actions):
         self.model.train()  # as lerobot-train; PI05Policy.predict_action_chunk sets eval()
         noise = self.model.sample_noise(actions.shape, actions.device)
         time_ = self.model.sample_time(actions.shape[0], actions.device)
-        losses = PI05Pytorch.forward(self.model, *inputs, actions, noise, time_)
+        losses = self.forward(*inputs, actions, noise, time_)
         losses[..., :ACTION_DIM].mean().backward()
         clip_and_step(self.optimizer)
         self.optimizer.zero_grad(set_to_none=True)
@@ -116,7 +126,7 @@ class Pi05Baseline:
     @torch.no_grad()
     def infer(self, inputs):
         self.model.eval()
-        return PI05Pytorch.sample_actions(self.model, *inputs)
+        return self.sample_actions(*inputs)
 
     def parameters(self):
         return self.model.parameters()
@@ -425,6 +435,28 @@ def pass_profile(size: str, args) -> dict[str, dict]:
     return profile
 
 
+def compiled_table(size: str, args) -> dict:
+    """CR / π0.5, eager and compiled (`compile_model=true`, `--compile-mode`), at one size."""
+    out = {}
+    for label, compile_settings in (
+        ("eager", {}),
+        ("compiled", {"compile_model": True, "compile_mode": args.compile_mode}),
+    ):
+        config = cr_config(size, **switches(args), **compile_settings)
+        rows = measure({model: (model, config) for model in ("pi05", "cr")}, args)
+        out[label] = {"rows": rows, "cr/pi05": {k: rows["cr"][f"{k}_ratio"] for k in ("infer", "train")}}
+    print(
+        f"\n{size}, CR / π0.5 (mode {args.compile_mode}): {'':<4}{'infer':>8}{'train':>8}   π0.5 s: infer, train"
+    )
+    for label, table in out.items():
+        pi05 = table["rows"]["pi05"]
+        print(
+            f"{'':<{len(size) + 2}}{label:<24}{table['cr/pi05']['infer']:>8.3f}{table['cr/pi05']['train']:>8.3f}"
+            f"   {pi05['infer_s']:.4f}, {pi05['train_s']:.4f}"
+        )
+    return out
+
+
 def print_table(size: str, table: dict) -> None:
     print(f"\n{size}: {'model':<14}{'infer_s':>10}{'train_s':>10}{'peak_mib':>10}")
     for model, row in table["rows"].items():
@@ -452,7 +484,11 @@ def main():
     parser.add_argument(
         "--gradient-checkpointing", action="store_true", help="gradient_checkpointing=true on both models"
     )
-    parser.add_argument("--output", default=str(Path(__file__).with_name("results.json")))
+    parser.add_argument("--compile", action="store_true", help="eager and compiled CR / π0.5 only")
+    parser.add_argument("--compile-mode", default="default", help="torch.compile mode with --compile")
+    parser.add_argument(
+        "--output", default=None, help="JSON (default results.json, results/compile.json with --compile)"
+    )
     parser.add_argument("--rss-probe", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.rss_probe:
@@ -465,7 +501,12 @@ def main():
                     "device": torch.cuda.get_device_name() if device == "cuda" else "cpu", "torch": torch.__version__},
         "sizes": {},
     }  # fmt: skip
+    default_output = "results/compile.json" if args.compile else "results.json"
+    args.output = args.output or str(Path(__file__).parent / default_output)
     for size in args.sizes:
+        if args.compile:
+            report["sizes"][size] = {"compile": compiled_table(size, args)}
+            continue
         table = main_table(size, args)
         print_table(size, table)
         if size != "tiny" and not args.no_scaling:

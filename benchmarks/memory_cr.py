@@ -1,4 +1,5 @@
-"""Peak memory of one training step, CR against LeRobot's π0.5 at the same dims, counted exactly.
+"""Peak memory of one training step and of one inference call, CR against LeRobot's π0.5 at the
+same dims, counted exactly.
 
     python benchmarks/memory_cr.py            # bench (real tensors) + π0.5 size (estimated), ~10 min on 2 cores
 
@@ -16,6 +17,10 @@ Recipes: full fine-tune, the small-card recipe (`train_expert_only` + `freeze_vi
 LoRA r=16 (`--peft.method_type=LORA --peft.r=16`: π0.5's targets on both, CR's thought interface
 trained in full), all with `gradient_checkpointing=true`, at batch 8 and 32; bench size (3 cameras × 256 image
 tokens, 200 text tokens, widths a CPU runs) in float32, π0.5 size in bfloat16.
+Inference (`INFERENCE`): one `select_action` that computes a chunk (CR's thoughts and 10 Euler
+steps; π0.5's image preprocessing and `sample_actions`, what its `select_action` runs), batch 1,
+3 cameras, no gradients; `start` is the weights, buffers and the observation. Its π0.5-size rows
+say whether a 12 GB card (the paper's RTX 5070) holds it beside the CUDA context (`CUDA_CONTEXT_GIB`).
 Writes the table to stdout and everything to --output (JSON).
 """
 
@@ -40,6 +45,7 @@ from peft import LoraConfig
 from torch.nn.functional import pad
 
 from lerobot_policy_cr.adapters import add_adapter, default_targets
+from lerobot_policy_cr.modeling_cr import CRModel
 
 RECIPES = {
     "full fine-tune": dict(gradient_checkpointing=True),
@@ -48,6 +54,11 @@ RECIPES = {
 }
 LORA_RANK = 16
 BATCHES = (8, 32)
+INFERENCE = "inference"
+DEPLOY_CARD_GIB = 12  # the paper's RTX 5070
+# What the CUDA context takes before any tensor (driver, kernels, cuBLAS/cuDNN workspaces): ~0.5 GiB
+# with CUDA's lazy module loading (the default since CUDA 11.7), over 1 GiB without; 1 GiB kept.
+CUDA_CONTEXT_GIB = 1.0
 MODELS = ("pi05", "cr")
 MODEL_NAMES = {"pi05": "π0.5", "cr": "CR"}
 CARDS_GIB = (24, 40, 80)
@@ -96,10 +107,12 @@ class LiveBytes(MetaItems):
         return out
 
 
-def build(model: str, size: str, recipe: str, meta: bool):
-    """A runner whose `train_step` is one lerobot-train step, its AdamW foreach as on a GPU."""
-    config = cr_config(size, **RECIPES[recipe])  # bfloat16 at the π0.5 sizes, float32 below
-    config.device = "meta" if meta else "cpu"
+def build(model: str, size: str, recipe: str, device: str, **overrides):
+    """A runner on `device` (meta: counted, no memory) whose `train_step` is one lerobot-train
+    step, its AdamW foreach as on a GPU (none for `INFERENCE`); `overrides` are config fields."""
+    settings = RECIPES.get(recipe, {}) | overrides
+    config = cr_config(size, **settings)  # bfloat16 at the π0.5 sizes, float32 below
+    config.device = device
     with torch.device(config.device):
         runner = Pi05Baseline(config) if model == "pi05" else CRRunner(config)
     module = runner.model if model == "pi05" else runner.policy
@@ -111,8 +124,9 @@ def build(model: str, size: str, recipe: str, meta: bool):
     if model == "cr":  # the policy's step counter and noise stream are read on the CPU
         module.training_step = torch.zeros((), dtype=torch.long)
         module.rng_state = torch.Generator().manual_seed(0).get_state()
-    trained = [p for p in module.parameters() if p.requires_grad]
-    runner.optimizer = torch.optim.AdamW(trained, lr=1e-5, foreach=True)
+    if recipe != INFERENCE:
+        trained = [p for p in module.parameters() if p.requires_grad]
+        runner.optimizer = torch.optim.AdamW(trained, lr=1e-5, foreach=True)
     return runner, module, config
 
 
@@ -131,8 +145,38 @@ def training_step(model: str, runner, config, batch_size: int):
     return batch, step
 
 
+def inference_call(model: str, runner, config):
+    """The observation and one `select_action` that computes a chunk, without gradients."""
+    batch = {k: v for k, v in make_batch(config, 1).items() if not k.startswith("action")}
+    if model == "cr":
+        runner.policy.eval()
+        return batch, torch.no_grad()(lambda: runner.policy.select_action(batch))
+
+    @torch.no_grad()
+    def call():
+        images, masks = PI05Policy._preprocess_images(runner, batch)
+        language = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+        runner.infer((images, masks, *language))
+
+    return batch, call
+
+
+def measure_inference(size: str, model: str, meta: bool) -> dict:
+    runner, module, config = build(model, size, INFERENCE, "meta" if meta else "cpu")
+    batch, call = inference_call(model, runner, config)
+    counter = LiveBytes()
+    for tensor in (*module.parameters(), *module.buffers(), *batch.values()):
+        counter.track(tensor)
+    start = counter.current
+    with counter:
+        call()
+    return {"start_bytes": start, "peak_bytes": counter.peak, "step_bytes": counter.peak - start}
+
+
 def measure(size: str, recipe: str, batch_size: int, model: str, meta: bool) -> dict:
-    runner, module, config = build(model, size, recipe, meta)
+    if recipe == INFERENCE:
+        return measure_inference(size, model, meta)
+    runner, module, config = build(model, size, recipe, "meta" if meta else "cpu")
     batch, train = training_step(model, runner, config, batch_size)
     with MetaItems():  # warm-up: AdamW state, CR's teacher
         train()
@@ -156,8 +200,13 @@ def measure(size: str, recipe: str, batch_size: int, model: str, meta: bool) -> 
 
 def cells() -> list[tuple[str, str, int, str, bool]]:
     """(size, recipe, batch, model, meta): bench counted for real and on meta, π0.5 size on meta,
-    plus bench batch 4 (issue 11's goal)."""
+    plus bench batch 4 (issue 11's goal) and inference at batch 1."""
     out = [("bench", "full fine-tune", 4, model, False) for model in MODELS]
+    out += [
+        (size, INFERENCE, 1, model, meta)
+        for size, meta in (("bench", False), ("bench", True), ("full", True))
+        for model in MODELS
+    ]
     for size in ("bench", "full"):
         for recipe in RECIPES:
             for batch in BATCHES:
@@ -202,6 +251,7 @@ def main():
         )
     )
     write_section(Path(__file__).with_name("README.md"), "memory", report["table_markdown"])
+    write_section(Path(__file__).with_name("README.md"), "inference_memory", report["inference_markdown"])
     print(f"\nwrote {output} and the table of benchmarks/README.md")
 
 
@@ -246,7 +296,47 @@ def summary(rows: dict[tuple, dict]) -> dict:
             f" + teacher and EMA residuals {cr['teacher_bytes'] / GIB:.1f} = {goal / GIB:.1f} GiB: "
             + ("met" if cr["peak_bytes"] <= goal else "NOT met")
         )
-    return {"text": "\n".join(text), "table_markdown": "\n".join(lines), "largest_batch": largest}
+    inference = inference_table(rows)
+    text += ["", inference]
+    return {
+        "text": "\n".join(text),
+        "table_markdown": "\n".join(lines),
+        "inference_markdown": inference,
+        "largest_batch": largest,
+    }
+
+
+def lm_head_bytes(size: str) -> int:
+    """Both language-model heads at `size`: weights no inference reads (CR's and π0.5's alike)."""
+    with torch.device("meta"):
+        model = CRModel(cr_config(size, device="cpu"))
+    heads = (model.paligemma_with_expert.paligemma.lm_head, model.paligemma_with_expert.gemma_expert.lm_head)
+    return sum(p.numel() * p.element_size() for head in heads for p in head.parameters())
+
+
+def inference_table(rows: dict[tuple, dict]) -> str:
+    """One select_action at π0.5 size in bfloat16 (batch 1, 3 cameras) against the deployment card."""
+    free = DEPLOY_CARD_GIB * 1e9 / GIB - CUDA_CONTEXT_GIB  # a "12 GB" card holds 12e9 bytes
+    header = (
+        "| π0.5 size, bfloat16, batch 1, 3 cameras | weights and observation | peak of one select_action | "
+        f"{DEPLOY_CARD_GIB} GB card, {CUDA_CONTEXT_GIB:.0f} GiB kept for the CUDA context |"
+    )
+    lines = [header, "|---|---|---|---|"]
+    for model in MODELS:
+        row = rows[("full", INFERENCE, 1, model, True)]
+        peak = row["peak_bytes"] / GIB
+        verdict = (
+            f"fits, {free - peak:.1f} GiB to spare"
+            if peak <= free
+            else f"does not fit by {peak - free:.1f} GiB"
+        )
+        lines.append(
+            f"| {MODEL_NAMES[model]} | {row['start_bytes'] / GIB:.2f} GiB | {peak:.2f} GiB | {verdict} |"
+        )
+    lines.append(
+        f"| of which the two language-model heads (no inference reads them) | {lm_head_bytes('full') / GIB:.2f} GiB | | |"
+    )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

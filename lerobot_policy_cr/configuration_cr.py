@@ -117,11 +117,6 @@ class CRConfig(PI05Config):
                 "curriculum counter that PEFT's wrapper cannot hold; leave it false, train with --peft.* "
                 "and load the checkpoint with --policy.path (or --policy.pretrained_path)"
             )
-        if self.compile_model:
-            raise ValueError(
-                "policy.compile_model=true is not supported by CR: its Gemma passes extend a KV cache "
-                "one thought at a time; leave it false"
-            )
         if self.action_chunk_len < 1 or self.chunk_size % self.action_chunk_len != 0:
             raise ValueError(
                 f"policy.chunk_size={self.chunk_size} (H) is not divisible by policy.action_chunk_len="

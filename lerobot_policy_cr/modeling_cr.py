@@ -347,6 +347,9 @@ class CRPolicy(PI05Policy):
         self.config = config
         self.init_rtc_processor()
         self.model = CRModel(config, rtc_processor=self.rtc_processor)
+        self._student_pass, self._sample_actions = self.model.__call__, self.model.sample_actions
+        if config.compile_model:
+            self._compile()
         self.register_buffer("training_step", torch.zeros((), dtype=torch.long))
         seed = int(torch.randint(0, 2**62, (), device="cpu"))  # the run's seed (lerobot-train seeds first)
         self.register_buffer("rng_state", torch.Generator().manual_seed(seed).get_state())
@@ -360,6 +363,19 @@ class CRPolicy(PI05Policy):
         self.latest_latent_codes: Tensor | None = None
         self.to(config.device)
         self.reset()
+
+    def _compile(self) -> None:
+        """`compile_model=true`, as π0.5 compiles its network (LeRobot's `PI05Pytorch`): the
+        student's training pass (prefix, thoughts, action expert) and its sampling (prefix,
+        thoughts, every denoising step), each one graph. The compiled functions live on the
+        policy, not on `model`, so the teacher (a deep copy of `model`) never runs the student's.
+        The curriculum compiles one graph per number of active slots; the last stage's is reused
+        from then on. With `gradient_checkpointing=true` π0.5's checkpointed image embedding breaks
+        the graph: transformers records the vision tower's outputs by a side effect, which
+        dynamo refuses inside a checkpoint region (unavoidable here, the rest stays compiled)."""
+        torch.set_float32_matmul_precision("high")
+        self._student_pass = torch.compile(self.model.forward, mode=self.config.compile_mode)
+        self._sample_actions = torch.compile(self.model.sample_actions, mode=self.config.compile_mode)
 
     # ------------------------------------------------------------------ training
     def get_optim_params(self):
@@ -455,7 +471,7 @@ class CRPolicy(PI05Policy):
             else torch.ones_like(u_t[..., 0], dtype=torch.bool)
         )
 
-        velocity, thoughts = self.model(images, img_masks, tokens, masks, x_t, time, num_slots)
+        velocity, thoughts = self._student_pass(images, img_masks, tokens, masks, x_t, time, num_slots)
         losses = {"fm": masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)}
         zero = torch.zeros_like(losses["fm"])
         if self.config.wae_enabled and thoughts is None:
@@ -515,7 +531,7 @@ class CRPolicy(PI05Policy):
         self.eval()
         images, img_masks = self._preprocess_images(batch)
         tokens, masks = self._language(batch)
-        actions, thoughts = self.model.sample_actions(
+        actions, thoughts = self._sample_actions(
             images, img_masks, tokens, masks, num_slots=self.active_thought_slots, **kwargs
         )
         self.latest_latent_codes = None if thoughts is None else thoughts.code.detach()

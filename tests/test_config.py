@@ -45,7 +45,6 @@ def test_tiny_size_defaults_to_packaged_tokenizer():
         (dict(thought_curriculum_steps=(5, 1)), "0 <= start <= end"),
         (dict(num_thought_slots=0), "use_thoughts=false"),
         (dict(dtype="float16"), "policy.dtype"),
-        (dict(compile_model=True), "compile_model=true is not supported"),
         (
             dict(expert_reads_prefix=False, use_thoughts=False),
             "expert_reads_prefix=false.*use_thoughts=true",
