@@ -20,6 +20,7 @@ what it measured:
 """
 
 import argparse
+import gc
 import json
 import statistics
 import sys
@@ -87,7 +88,15 @@ def teacher_moves(policy, before: dict[str, torch.Tensor]) -> dict:
     }
 
 
+def free(device: str) -> None:
+    """Drop the previous cell's model (CR's teacher holds reference cycles) before the next."""
+    gc.collect()
+    if device == "cuda":
+        torch.cuda.empty_cache()
+
+
 def training_peak(model: str, size: str, recipe: str, batch: int, device: str) -> tuple[dict, dict | None]:
+    free(device)
     runner, module, config = build(model, size, recipe, device)
     data, step = training_step(model, runner, config, batch)
     step()  # warm-up: AdamW state, CR's teacher
@@ -116,6 +125,7 @@ def training_peak(model: str, size: str, recipe: str, batch: int, device: str) -
 def latency(model: str, size: str, device: str, compile_mode: str | None, repeats: int) -> float:
     """Median seconds of one select_action computing a chunk, eager or compiled."""
     compiled = {} if compile_mode is None else {"compile_model": True, "compile_mode": compile_mode}
+    free(device)
     runner, module, config = build(model, size, INFERENCE, device, **compiled)
     _, call = inference_call(model, runner, config)
     times = []
@@ -159,8 +169,6 @@ def main():
             record(output, report)
             print(f"{recipe:<16}{model:>6}: peak {row['peak_bytes'] / GIB:.2f} GiB, memory_cr "
                   f"{row['estimate_bytes'] / GIB:.2f} GiB", flush=True)  # fmt: skip
-            if args.device == "cuda":
-                torch.cuda.empty_cache()
     print(f"teacher: {report['teacher']}", flush=True)
     modes = [None] + ([] if args.compile_mode == "none" else [args.compile_mode])
     for mode in modes:

@@ -10,6 +10,9 @@ command again. Two grids:
   same seed (the same data order) at one commit, at `none` and at the graded position shifts
   `STRENGTHS`, seed by seed; then the second tier (`SECOND_TIER`) at the same cells;
 - `ablations` (RESULTS): the ablation grid of issues 1-13, `none` and the ungraded families.
+Beside the rollouts, every trained checkpoint gets its held-out flow-matching error on expert
+episodes recorded at `none` and at each graded strength (COMPANION, no rollouts: `--companion`
+scores the checkpoints already trained).
 Run two processes on different seeds with OMP_NUM_THREADS=1 each (2 cores): each trains a
 variant in ~5 min and evaluates a cell in ~2.5-4 min (benchmarks/README.md, "What a cell costs").
 
@@ -39,6 +42,7 @@ RESULTS = ROOT / "benchmarks" / "results" / "metaworld_ablations.jsonl"
 EVIDENCE_RESULTS = ROOT / "benchmarks" / "results" / "metaworld_evidence.jsonl"
 CALIBRATION = ROOT / "benchmarks" / "results" / "shift_calibration.jsonl"
 REUSABILITY = ROOT / "benchmarks" / "results" / "metaworld_reusability.jsonl"
+COMPANION = ROOT / "benchmarks" / "results" / "metaworld_fm_companion.jsonl"
 VARIANTS = {
     "full": [],
     # π0.5 at our scale: CR with every CR part off (π0.5's expert, one attention block over H).
@@ -70,6 +74,7 @@ SEEDS = tuple(range(1, 13))
 PAIRED_SEEDS = SEEDS[:6]  # the minimum; seeds 7-12 until the paired CI is within ±6 points
 OLD_SEEDS = SEEDS[:3]  # the ablation grid of issues 1-13
 HELD_OUT_SEED = 100_000  # the expert recordings use seeds 0 .. 1000·len(TASKS)
+HELD_OUT_EPISODES = 3  # per task, at every shift
 
 
 def ungraded_strength(perturbation: str) -> float:
@@ -207,6 +212,51 @@ def calibrate(out: Path, steps: int, episodes: int, variants: list[str], seeds: 
                 )
 
 
+def held_out_root(out: Path, strength: float) -> Path:
+    """Expert episodes at held-out seeds (HELD_OUT_SEED), in distribution (`held_out`, also the
+    reusability data) or under the graded position shift `strength` (the same seeds)."""
+    return out / "held_out" if strength == 0 else out / f"held_out-widened{strength:g}"
+
+
+def record_held_out(out: Path) -> None:
+    from record_metaworld import record
+
+    for strength in (0.0, *STRENGTHS):
+        root = held_out_root(out, strength)
+        if not (root / "meta" / "info.json").exists():
+            shift = {"perturbation": "position_widened", "strength": strength} if strength else {}
+            record(
+                root,
+                TASKS.split(","),
+                HELD_OUT_EPISODES,
+                seed=HELD_OUT_SEED,
+                repo_id="local/held_out",
+                **shift,
+            )
+
+
+def score_companion(out: Path, steps: int, variants: list[str], seeds: list[int]) -> None:
+    """COMPANION rows: each trained checkpoint's held-out flow-matching error on the experts'
+    episodes at `none` and at each graded strength (no rollouts: `flow_matching_scores`)."""
+    from lerobot_policy_cr.reusability import flow_matching_scores
+
+    done = {(r["variant"], r["seed"], r["strength"]) for r in rows(COMPANION)}
+    for variant in variants:
+        for seed in seeds:
+            final = (
+                out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+            )
+            for perturbation, strength in graded_shifts():
+                if not final.exists() or (variant, seed, strength) in done:
+                    continue
+                error = flow_matching_scores(str(final), str(held_out_root(out, strength)), 8, 32)
+                train_commit = (out / f"{variant}-seed{seed}" / "train_commit").read_text().strip()
+                append(COMPANION, {"variant": variant, "seed": seed, "perturbation": perturbation,
+                                   "strength": strength, "fm_error": error, "train_commit": train_commit,
+                                   "commit": git_commit()})  # fmt: skip
+                print(f"companion {variant} seed {seed} s={strength}: {error:.4f}", flush=True)
+
+
 def score_reusability(out: Path, steps: int, variants: list[str], seeds: list[int]) -> None:
     """REUSABILITY rows for every trained checkpoint with thoughts: on held-out data, the teacher's
     L_verify and the student's own error from each code source (`consumers_of` its config)."""
@@ -243,9 +293,9 @@ def fill(
 
     if not (out / "dataset" / "meta" / "info.json").exists():
         record(out / "dataset", TASKS.split(","), expert_episodes)
-    if not (out / "held_out" / "meta" / "info.json").exists():  # other seeds than the training data
-        record(out / "held_out", TASKS.split(","), 3, seed=HELD_OUT_SEED, repo_id="local/held_out")
+    record_held_out(out)  # other seeds than the training data, at every graded shift
     score_reusability(out, steps, variants, seeds)
+    score_companion(out, steps, variants, seeds)
     results, cells = GRIDS[grid]
     done = {(r["variant"], r["seed"], r["perturbation"], r["strength"]) for r in rows(results)}
     for cell in cells():
@@ -255,6 +305,7 @@ def fill(
         append(results, row)
         print(f"{cell}: {row['overall_success']:.1f}% -> {results}", flush=True)
         score_reusability(out, steps, variants, seeds)
+        score_companion(out, steps, variants, seeds)
 
 
 def main():
@@ -273,6 +324,11 @@ def main():
     parser.add_argument("--calibrate", action="store_true", help="eval trained checkpoints at --strengths")
     parser.add_argument("--strengths", default="0.05,0.1,0.2,0.3,0.5", help="with --calibrate")
     parser.add_argument("--report", action="store_true", help="render the tables and plots from RESULTS")
+    parser.add_argument(
+        "--companion",
+        action="store_true",
+        help="only the held-out flow-matching error of trained checkpoints",
+    )
     args = parser.parse_args()
     variants = args.variants.split(",")
     if unknown := sorted(set(variants) - set(VARIANTS)):
@@ -294,6 +350,9 @@ def main():
     if args.calibrate:
         strengths = [float(s) for s in args.strengths.split(",")]
         calibrate(out, args.steps, args.episodes, variants, seeds, strengths)
+    elif args.companion:
+        record_held_out(out)
+        score_companion(out, args.steps, variants, seeds)
     else:
         fill(out, args.grid, args.steps, args.episodes, args.expert_episodes, variants, seeds)
 

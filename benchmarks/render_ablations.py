@@ -18,7 +18,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-from metaworld_ablations import CALIBRATION, EVIDENCE, EVIDENCE_RESULTS, RESULTS, REUSABILITY
+from metaworld_ablations import CALIBRATION, COMPANION, EVIDENCE, EVIDENCE_RESULTS, RESULTS, REUSABILITY
 from metaworld_ablations import rows as read_rows
 from scipy import stats
 
@@ -42,39 +42,43 @@ def ci95(values: list[float]) -> tuple[float, float]:
     return float(values.mean()), float(half)
 
 
-def cell_text(values: list[float]) -> str:
+def cell_text(values: list[float], digits: int = 1) -> str:
     if not values:
         return "–"
     mean, half = ci95(values)
-    return f"{mean:.1f} ± {'–' if np.isnan(half) else f'{half:.1f}'} (n={len(values)})"
+    return f"{mean:.{digits}f} ± {'–' if np.isnan(half) else f'{half:.{digits}f}'} (n={len(values)})"
 
 
-def by_cell(rows: list[dict]) -> dict[tuple[str, str], dict[int, float]]:
-    """(variant, shift name) -> {seed: overall success (%)}."""
+def by_cell(rows: list[dict], field: str = "overall_success") -> dict[tuple[str, str], dict[int, float]]:
+    """(variant, shift name) -> {seed: the row's `field`} (overall success, %, by default)."""
     cells = defaultdict(dict)
     for row in rows:
-        cells[(row["variant"], shift_name(row["perturbation"], row["strength"]))][row["seed"]] = row[
-            "overall_success"
-        ]
+        cells[(row["variant"], shift_name(row["perturbation"], row["strength"]))][row["seed"]] = row[field]
     return cells
 
 
-def success_table(rows: list[dict]) -> str:
+def success_table(rows: list[dict], field: str = "overall_success", digits: int = 1) -> str:
     """Markdown: a row per variant, a column per shift, each cell mean ± 95 % CI (n seeds)."""
-    cells = by_cell(rows)
+    cells = by_cell(rows, field)
     variants = list(dict.fromkeys(v for v, _ in cells))
     shifts = list(dict.fromkeys(s for _, s in cells))
     lines = ["| variant | " + " | ".join(shifts) + " |", "|---" * (len(shifts) + 1) + "|"]
     for variant in variants:
-        row = [cell_text(list(cells.get((variant, shift), {}).values())) for shift in shifts]
+        row = [cell_text(list(cells.get((variant, shift), {}).values()), digits) for shift in shifts]
         lines.append(f"| {variant} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
-def paired_differences(rows: list[dict], candidate: str = CANDIDATE, reference: str = REFERENCE) -> str:
+def paired_differences(
+    rows: list[dict],
+    candidate: str = CANDIDATE,
+    reference: str = REFERENCE,
+    field: str = "overall_success",
+    digits: int = 1,
+) -> str:
     """Markdown: per shift, candidate − reference over the seeds both have, mean ± 95 % CI, the
     interval's ends and each seed's difference."""
-    cells = by_cell(rows)
+    cells = by_cell(rows, field)
     shifts = list(dict.fromkeys(s for _, s in cells))
     lines = [
         f"| shift | {reference} | {candidate} − {reference} | 95 % CI | seeds | per seed |",
@@ -87,10 +91,11 @@ def paired_differences(rows: list[dict], candidate: str = CANDIDATE, reference: 
             continue
         differences = [ours[s] - theirs[s] for s in seeds]
         mean, half = ci95(differences)
-        interval = "–" if np.isnan(half) else f"[{mean - half:+.1f}, {mean + half:+.1f}]"
+        d = digits
+        interval = "–" if np.isnan(half) else f"[{mean - half:+.{d}f}, {mean + half:+.{d}f}]"
         lines.append(
-            f"| {shift} | {np.mean([theirs[s] for s in seeds]):.1f} | {mean:+.1f} | {interval} | "
-            f"{len(seeds)} | " + ", ".join(f"{d:+.1f}" for d in differences) + " |"
+            f"| {shift} | {np.mean([theirs[s] for s in seeds]):.{d}f} | {mean:+.{d}f} | {interval} | "
+            f"{len(seeds)} | " + ", ".join(f"{x:+.{d}f}" for x in differences) + " |"
         )
     return "\n".join(lines)
 
@@ -165,6 +170,41 @@ def render_reusability(results: Path = REUSABILITY) -> str:
     return "\n".join(lines)
 
 
+def companion_tracking(companion: list[dict], evidence: list[dict]) -> str:
+    """Whether the held-out flow-matching error tracks closed-loop success, over the cells
+    (variant, seed, strength) that have both: Spearman's rho of error against success over all
+    of them (the shift moves both), and Pearson's r after subtracting each shift's means (at one
+    shift, does a checkpoint with a lower error succeed more?)."""
+    success = {(r["variant"], r["seed"], r["strength"]): r["overall_success"] for r in evidence}
+    pairs = [(r["strength"], r["fm_error"], success[k]) for r in companion
+             if (k := (r["variant"], r["seed"], r["strength"])) in success]  # fmt: skip
+    if len(pairs) < 4:
+        return f"Tracking: {len(pairs)} cells have both an error and a success; too few to say."
+    strengths, errors, successes = (np.array(x) for x in zip(*pairs, strict=True))
+    rho, p_all = stats.spearmanr(errors, successes)
+    centred = [(errors[strengths == s] - errors[strengths == s].mean(),
+                successes[strengths == s] - successes[strengths == s].mean()) for s in np.unique(strengths)]  # fmt: skip
+    e, q = (np.concatenate(x) for x in zip(*centred, strict=True))
+    r, p_within = stats.pearsonr(e, q) if e.std() > 0 and q.std() > 0 else (float("nan"), float("nan"))
+    return (
+        f"Tracking, over {len(pairs)} cells with both: Spearman's rho(error, success) = {rho:.2f} "
+        f"(p = {p_all:.2g}); within a shift (each shift's means removed), Pearson's r = {r:.2f} (p = {p_within:.2g})."
+    )
+
+
+def render_companion(results: Path = COMPANION, evidence: Path = EVIDENCE_RESULTS) -> str:
+    """The held-out flow-matching error per variant and shift (mean ± 95 % CI over seeds), the
+    paired difference full − pi05_like, and whether it tracks closed-loop success."""
+    rows = read_rows(results)
+    return "\n\n".join(
+        [
+            success_table(rows, "fm_error", 4),
+            paired_differences(rows, field="fm_error", digits=4),
+            companion_tracking(rows, read_rows(evidence)),
+        ]
+    )
+
+
 def write_section(readme: Path, name: str, text: str) -> None:
     """Replace what stands between `<!-- name -->` and `<!-- /name -->` in readme with text."""
     begin, end = f"<!-- {name} -->", f"<!-- /{name} -->"
@@ -184,6 +224,10 @@ def render_all(readme: Path = README) -> str:
         robustness_curve(rows, EVIDENCE_RESULTS.with_suffix(".png"))
         write_section(readme, "evidence", tables)
         written.append(tables)
+    if COMPANION.exists():
+        companion = render_companion()
+        write_section(readme, "companion", companion)
+        written.append(companion)
     if CALIBRATION.exists():
         calibration = success_table(read_rows(CALIBRATION))
         write_section(readme, "calibration", calibration)

@@ -1,9 +1,11 @@
-"""Record a LeRobotDataset of Meta-World's scripted experts in the `cr_metaworld` env (unperturbed).
+"""Record a LeRobotDataset of Meta-World's scripted experts in the `cr_metaworld` env.
 
 Each episode runs the task's expert (`metaworld.policies`, acting on the raw 39-D observation)
 from a seeded start until success or the episode limit; only successful episodes are kept.
 Frames hold what `lerobot-eval --env.type=cr_metaworld` later feeds the policy: the camera image
-at the env's size, the 4-D state, the 4-D action in [-1, 1] and the env's instruction.
+at the env's size, the 4-D state, the 4-D action in [-1, 1] and the env's instruction. Training
+data is unperturbed; `--perturbation position_widened --strength s` records the experts under a
+graded shift (their starts drawn as lerobot-eval draws them there).
 
 Normalisation: train on this data with MEAN_STD state and MIN_MAX action (the main job's flags).
 LeRobot's stored q01/q99 are averages of per-episode quantiles, not global ones: the gripper
@@ -71,6 +73,8 @@ def record(
     max_steps: int = 150,
     seed: int = 0,
     repo_id: str = "local/metaworld_experts",
+    perturbation: str = "none",
+    strength: float = 0.0,
 ) -> tuple[LeRobotDataset, dict[str, float]]:
     """Record `episodes` successful expert episodes per task; return the dataset and expert success rates.
 
@@ -85,7 +89,12 @@ def record(
     success_rate = {}
     for task_index, task in enumerate(tasks):
         env = CRMetaworldEnv(
-            task, episode_length=max_steps, observation_height=image_size, observation_width=image_size
+            task,
+            perturbation=perturbation,
+            episode_length=max_steps,
+            observation_height=image_size,
+            observation_width=image_size,
+            strength=strength,
         )
         kept, tried = 0, 0
         with tqdm(total=episodes, desc=f"expert {task}") as progress:
@@ -115,10 +124,19 @@ def main():
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--max-steps", type=int, default=150)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--perturbation", default="none", help="an env.perturbation (default: none)")
+    parser.add_argument("--strength", type=float, default=0.0, help="of a graded perturbation")
     args = parser.parse_args()
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     dataset, success_rate = record(
-        args.root, tasks, args.episodes, args.image_size, args.max_steps, args.seed
+        args.root,
+        tasks,
+        args.episodes,
+        args.image_size,
+        args.max_steps,
+        args.seed,
+        perturbation=args.perturbation,
+        strength=args.strength,
     )
     print(f"{dataset.num_episodes} episodes, {dataset.num_frames} frames in {args.root}")
     for task, rate in success_rate.items():

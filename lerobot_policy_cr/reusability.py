@@ -7,7 +7,8 @@ A consumer's flow-matching error on held-out data when it acts from
 The consumer is the EMA teacher (its error is L_verify) or the student itself (does the producer
 use its own codes?). A working interface gives student < shuffled and student < zero. Without
 self-verification (`use_self_verification=false`) a checkpoint has no teacher: only the student
-consumes.
+consumes. `flow_matching_scores` is the plain held-out L_fm of any checkpoint (with thoughts or
+without): the evidence grid's companion to closed-loop success.
 
     python -m lerobot_policy_cr.reusability --policy-path <checkpoint>/pretrained_model \\
         --dataset-root <held-out LeRobotDataset> [--consumer teacher|student --batches 8 --batch-size 32]
@@ -49,21 +50,14 @@ def resolve_consumer(config, consumer: str | None) -> str:
     return consumer
 
 
-@torch.no_grad()
-def reusability_losses(
-    policy, batch: dict[str, Tensor], seed: int = 0, consumer: str | None = None
-) -> dict[str, float]:
-    """The consumer's mean flow-matching error over a preprocessed batch (B >= 2) for each code
-    source; ε and t drawn from `seed`. The teacher (the default where there is one) gives L_verify."""
-    consumer = resolve_consumer(policy.config, consumer)
+def flow_matching_inputs(policy, batch: dict[str, Tensor], seed: int):
+    """The model inputs and a flow-matching target of a preprocessed batch, eps and t drawn from
+    `seed` (the CPU generator only, restored after): (images, img_masks, tokens, masks), x_t, t,
+    u_t (B, H, action_dim) and the valid steps (B, H)."""
     images, img_masks = policy._preprocess_images(batch)
     tokens, masks = policy._language(batch)
     actions = policy.prepare_action(batch)
-    if actions.shape[0] < 2:
-        raise ValueError(
-            "reusability needs a batch of at least 2 samples (the shuffled codes are another sample's)"
-        )
-    with torch.random.fork_rng(devices=[]):  # the CPU generator only, restored after
+    with torch.random.fork_rng(devices=[]):
         torch.default_generator.manual_seed(seed)
         noise = policy.model.sample_noise(actions.shape, "cpu").to(actions.device)
         time = policy.model.sample_time(actions.shape[0], "cpu").to(actions.device)
@@ -74,7 +68,31 @@ def reusability_losses(
         if "action_is_pad" in batch
         else torch.ones_like(u_t[..., 0], dtype=torch.bool)
     )
-    _, thoughts = policy.model.think(images, img_masks, tokens, masks, max(policy.active_thought_slots, 1))
+    return (images, img_masks, tokens, masks), x_t, time, u_t, valid
+
+
+@torch.no_grad()
+def flow_matching_error(policy, batch: dict[str, Tensor], seed: int = 0) -> float:
+    """The student's L_fm (`masked_velocity_loss`, mean over the batch) on a preprocessed batch,
+    thinking with the curriculum's active slots as at inference; eps and t drawn from `seed`."""
+    inputs, x_t, time, u_t, valid = flow_matching_inputs(policy, batch, seed)
+    velocity, _ = policy.model(*inputs, x_t, time, policy.active_thought_slots)
+    return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid).mean().item()
+
+
+@torch.no_grad()
+def reusability_losses(
+    policy, batch: dict[str, Tensor], seed: int = 0, consumer: str | None = None
+) -> dict[str, float]:
+    """The consumer's mean flow-matching error over a preprocessed batch (B >= 2) for each code
+    source; ε and t drawn from `seed`. The teacher (the default where there is one) gives L_verify."""
+    consumer = resolve_consumer(policy.config, consumer)
+    inputs, x_t, time, u_t, valid = flow_matching_inputs(policy, batch, seed)
+    if x_t.shape[0] < 2:
+        raise ValueError(
+            "reusability needs a batch of at least 2 samples (the shuffled codes are another sample's)"
+        )
+    _, thoughts = policy.model.think(*inputs, max(policy.active_thought_slots, 1))
     codes = {
         "student": thoughts.code,
         "shuffled": thoughts.code.roll(1, 0),
@@ -83,22 +101,15 @@ def reusability_losses(
     model = policy._ensure_teacher() if consumer == "teacher" else policy.model
 
     def error(z: Tensor) -> float:
-        velocity = model.act_from_codes(images, img_masks, tokens, masks, z, x_t, time)
+        velocity = model.act_from_codes(*inputs, z, x_t, time)
         return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid).mean().item()
 
     return {name: error(z) for name, z in codes.items()}
 
 
-def reusability_scores(
-    policy_path: str,
-    dataset_root: str,
-    batches: int,
-    batch_size: int,
-    consumer: str | None = None,
-    device: str = "cpu",
-):
-    """Mean of `reusability_losses` over `batches` shuffled batches of a LeRobotDataset (+ the
-    consumer: by default the teacher, or the student where the policy has no teacher)."""
+def held_out_batches(policy_path: str, dataset_root: str, batches: int, batch_size: int, device: str):
+    """The checkpoint (eval) and `batches` preprocessed batches of a local LeRobotDataset, shuffled
+    with seed 0 (the same batches for every checkpoint)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -109,12 +120,6 @@ def reusability_scores(
     config = PreTrainedConfig.from_pretrained(policy_path)
     config.device = device
     policy = CRPolicy.from_pretrained(policy_path, config=config).eval()
-    consumer = resolve_consumer(config, consumer)
-    if consumer == "teacher" and policy._teacher_file is None:
-        raise FileNotFoundError(
-            f"{policy_path} has no teacher.safetensors: pass a lerobot-train checkpoint directory "
-            "(checkpoints/<step>/pretrained_model), which holds the EMA teacher"
-        )
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=policy_path)
     metadata = LeRobotDatasetMetadata("local/held_out", root=dataset_root)
     dataset = LeRobotDataset(
@@ -127,11 +132,42 @@ def reusability_scores(
         generator=torch.Generator().manual_seed(0),
         drop_last=True,
     )
+    return policy, (preprocessor(batch) for _, batch in zip(range(batches), loader, strict=False))
+
+
+def reusability_scores(
+    policy_path: str,
+    dataset_root: str,
+    batches: int,
+    batch_size: int,
+    consumer: str | None = None,
+    device: str = "cpu",
+):
+    """Mean of `reusability_losses` over `batches` shuffled batches of a LeRobotDataset (+ the
+    consumer: by default the teacher, or the student where the policy has no teacher)."""
+    policy, held_out = held_out_batches(policy_path, dataset_root, batches, batch_size, device)
+    consumer = resolve_consumer(policy.config, consumer)
+    if consumer == "teacher" and policy._teacher_file is None:
+        raise FileNotFoundError(
+            f"{policy_path} has no teacher.safetensors: pass a lerobot-train checkpoint directory "
+            "(checkpoints/<step>/pretrained_model), which holds the EMA teacher"
+        )
     totals = dict.fromkeys(CODE_SOURCES, 0.0)
-    for index, batch in zip(range(batches), loader, strict=False):
-        for name, value in reusability_losses(policy, preprocessor(batch), index, consumer).items():
+    for index, batch in enumerate(held_out):
+        for name, value in reusability_losses(policy, batch, index, consumer).items():
             totals[name] += value / batches
     return totals | {"consumer": consumer}
+
+
+def flow_matching_scores(policy_path: str, dataset_root: str, batches: int, batch_size: int, device="cpu"):
+    """Mean `flow_matching_error` over `batches` shuffled batches of a LeRobotDataset."""
+    policy, held_out = held_out_batches(policy_path, dataset_root, batches, batch_size, device)
+    errors = [flow_matching_error(policy, batch, index) for index, batch in enumerate(held_out)]
+    if not errors:
+        raise ValueError(
+            f"{dataset_root} holds fewer frames than one batch of {batch_size}: pass a smaller batch size"
+        )
+    return sum(errors) / len(errors)
 
 
 def main():

@@ -183,6 +183,19 @@ def test_recorder_keeps_successful_expert_episodes(tmp_path):
         record(tmp_path / "fail", [TASK], episodes=1, image_size=16, max_steps=3)
 
 
+def test_recorder_records_the_experts_under_a_graded_shift(tmp_path):
+    from record_metaworld import record
+
+    shift = {"perturbation": "position_widened", "strength": 1.0}
+    dataset, _ = record(tmp_path / "ds", [TASK], episodes=1, image_size=32, seed=5, **shift)
+    observation, _, _ = start("position_widened", seed=5, size=32, strength=1.0)  # as lerobot-eval draws it
+    np.testing.assert_allclose(
+        dataset[0]["observation.image"].permute(1, 2, 0).numpy() * 255, observation["pixels"], atol=1
+    )
+    unshifted, _, _ = start("none", seed=5, size=32)
+    assert np.abs(observation["pixels"].astype(float) - unshifted["pixels"]).max() > 0
+
+
 @pytest.mark.slow
 def test_the_main_job_runs_end_to_end_on_a_small_setting(tmp_path):
     """examples/metaworld_main.py: record -> lerobot-train -> lerobot-eval (none, position) -> table

@@ -103,6 +103,22 @@ def test_evidence_grid_pairs_seeds_and_names_each_shift():
     assert [ungraded_strength(p) for p in ("none", "position", "object")] == [0.0, 0.5, 1.0]
 
 
+def test_companion_tracking_pairs_error_with_success_over_all_cells_and_within_a_shift():
+    from render_ablations import companion_tracking
+
+    success = grid_rows([("full", 1, "none", 0.0, 80.0), ("full", 2, "none", 0.0, 60.0),
+                         ("full", 1, "position_widened", 0.5, 40.0), ("full", 2, "position_widened", 0.5, 20.0),
+                         ("full", 3, "none", 0.0, 50.0)])  # fmt: skip
+    errors = [{"variant": "full", "seed": seed, "strength": strength, "fm_error": error}
+              for seed, strength, error in ((1, 0.0, 0.1), (2, 0.0, 0.2), (1, 0.5, 0.3), (2, 0.5, 0.4))]  # fmt: skip
+    # error rises as success falls across all 4 cells (rho = -1); within each shift the seed with
+    # the lower error succeeds more (centred: e = -0.05, +0.05 against q = +10, -10: r = -1);
+    # seed 3 has no error and drops out
+    text = companion_tracking(errors, success)
+    assert "over 4 cells" in text and "rho(error, success) = -1.00" in text and "r = -1.00" in text
+    assert "too few" in companion_tracking(errors[:3], success)
+
+
 def test_reusability_report_averages_each_code_source_over_seeds(tmp_path):
     from render_ablations import render_reusability
 

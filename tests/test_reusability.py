@@ -7,7 +7,7 @@ import torch
 from tiny import tiny_batch, tiny_config
 
 from lerobot_policy_cr.modeling_cr import CRPolicy
-from lerobot_policy_cr.reusability import reusability_losses
+from lerobot_policy_cr.reusability import flow_matching_error, reusability_losses
 
 
 def test_scores_are_finite_seeded_and_match_the_verification_loss():
@@ -62,3 +62,24 @@ def test_the_student_consumes_with_its_own_weights_and_a_teacherless_policy_says
     teacherless = CRPolicy(tiny_config(use_self_verification=False)).eval()
     with pytest.raises(ValueError, match="consumer='student'"):
         reusability_losses(teacherless, batch, consumer="teacher")
+
+
+@pytest.mark.parametrize("use_thoughts", [True, False], ids=["cr", "pi05_like"])
+def test_flow_matching_error_of_a_zero_field_is_the_mean_square_target(use_thoughts):
+    """With the output projection zeroed v = 0, so L_fm = mean over valid steps and action dims
+    of u_t^2, u_t = eps - a with eps and t drawn from the seed as the function draws them."""
+    policy = CRPolicy(tiny_config(use_thoughts=use_thoughts)).eval()
+    torch.nn.init.zeros_(policy.model.action_out_proj.weight)
+    torch.nn.init.zeros_(policy.model.action_out_proj.bias)
+    batch = tiny_batch(policy.config, batch_size=3)
+    batch["action_is_pad"][1, -5:] = True
+    actions = policy.prepare_action(batch)
+    torch.manual_seed(7)
+    noise = policy.model.sample_noise(actions.shape, "cpu")
+    dims = batch["action"].shape[-1]
+    squared = (noise - actions)[..., :dims].pow(2).mean(-1)
+    valid = ~batch["action_is_pad"]
+    expected = ((squared * valid).sum(1) / valid.sum(1)).mean().item()
+    assert flow_matching_error(policy, batch, seed=7) == pytest.approx(expected, rel=1e-6)
+    assert flow_matching_error(policy, batch, seed=7) == flow_matching_error(policy, batch, seed=7)
+    assert flow_matching_error(policy, batch, seed=8) != pytest.approx(expected, rel=1e-3)
