@@ -26,6 +26,7 @@ from lerobot_policy_cr.envs.configuration_metaworld import GRADED
 
 README = Path(__file__).resolve().parent / "README.md"
 REFERENCE, CANDIDATE = EVIDENCE
+TARGET_HALF_WIDTH = 6.0  # points: issue 20's precision for the paired difference
 
 
 def shift_name(perturbation: str, strength: float) -> str:
@@ -69,20 +70,35 @@ def success_table(rows: list[dict], field: str = "overall_success", digits: int 
     return "\n".join(lines)
 
 
+def seeds_for(differences: list[float], half_width: float) -> str:
+    """The fewest seeds n whose 95 % t half-width t(0.975, n - 1) s / sqrt(n) is within
+    `half_width`, if the per-seed differences keep their sample std s; "–" from one seed."""
+    if len(differences) < 2:
+        return "–"
+    spread = float(np.std(differences, ddof=1))
+    n = 2
+    while stats.t.ppf(0.975, n - 1) * spread / np.sqrt(n) > half_width:
+        n += 1
+    return str(n)
+
+
 def paired_differences(
     rows: list[dict],
     candidate: str = CANDIDATE,
     reference: str = REFERENCE,
     field: str = "overall_success",
     digits: int = 1,
+    target: float | None = TARGET_HALF_WIDTH,
 ) -> str:
     """Markdown: per shift, candidate − reference over the seeds both have, mean ± 95 % CI, the
-    interval's ends and each seed's difference."""
+    interval's ends, each seed's difference and (with `target`) the seeds an interval of
+    ± target would take at the spread seen so far (`seeds_for`)."""
     cells = by_cell(rows, field)
     shifts = list(dict.fromkeys(s for _, s in cells))
+    extra = f" seeds for ±{target:g} |" if target is not None else ""
     lines = [
-        f"| shift | {reference} | {candidate} − {reference} | 95 % CI | seeds | per seed |",
-        "|---|---|---|---|---|---|",
+        f"| shift | {reference} | {candidate} − {reference} | 95 % CI | seeds | per seed |" + extra,
+        "|---|---|---|---|---|---|" + ("---|" if target is not None else ""),
     ]
     for shift in shifts:
         ours, theirs = cells.get((candidate, shift), {}), cells.get((reference, shift), {})
@@ -95,7 +111,10 @@ def paired_differences(
         interval = "–" if np.isnan(half) else f"[{mean - half:+.{d}f}, {mean + half:+.{d}f}]"
         lines.append(
             f"| {shift} | {np.mean([theirs[s] for s in seeds]):.{d}f} | {mean:+.{d}f} | {interval} | "
-            f"{len(seeds)} | " + ", ".join(f"{x:+.{d}f}" for x in differences) + " |"
+            f"{len(seeds)} | "
+            + ", ".join(f"{x:+.{d}f}" for x in differences)
+            + " |"
+            + (f" {seeds_for(differences, target)} |" if target is not None else "")
         )
     return "\n".join(lines)
 
@@ -199,7 +218,7 @@ def render_companion(results: Path = COMPANION, evidence: Path = EVIDENCE_RESULT
     return "\n\n".join(
         [
             success_table(rows, "fm_error", 4),
-            paired_differences(rows, field="fm_error", digits=4),
+            paired_differences(rows, field="fm_error", digits=4, target=None),
             companion_tracking(rows, read_rows(evidence)),
         ]
     )

@@ -73,7 +73,8 @@ def test_paired_difference_is_a_t_interval_over_the_seeds_both_variants_have():
                       ("full", 4, "none", 0.0, 99.0)])  # fmt: skip
     # differences +10, 0, +20 (seed 4 has no pair): mean 10, s = 10, half-width 24.84
     lines = paired_differences(rows).splitlines()
-    assert lines[2] == "| none | 40.0 | +10.0 | [-14.8, +34.8] | 3 | +10.0, +0.0, +20.0 |"
+    # ±6 at s = 10 needs t(0.975, n - 1) * 10 / sqrt(n) <= 6: n = 13 gives 6.04, n = 14 gives 5.77
+    assert lines[2] == "| none | 40.0 | +10.0 | [-14.8, +34.8] | 3 | +10.0, +0.0, +20.0 | 14 |"
 
 
 def test_robustness_curve_and_sections_are_written(tmp_path):
