@@ -436,24 +436,35 @@ def pass_profile(size: str, args) -> dict[str, dict]:
 
 
 def compiled_table(size: str, args) -> dict:
-    """CR / π0.5, eager and compiled (`compile_model=true`, `--compile-mode`), at one size."""
+    """CR / π0.5, eager and compiled (`compile_model=true`, `--compile-mode`), at one size; beside
+    them `cr_action_only` (CR with thoughts and the chunk-causal mask off: π0.5's network through
+    CR's code), which tells CR's passes from what the thoughts add."""
     out = {}
     for label, compile_settings in (
         ("eager", {}),
         ("compiled", {"compile_model": True, "compile_mode": args.compile_mode}),
     ):
         config = cr_config(size, **switches(args), **compile_settings)
-        rows = measure({model: (model, config) for model in ("pi05", "cr")}, args)
-        out[label] = {"rows": rows, "cr/pi05": {k: rows["cr"][f"{k}_ratio"] for k in ("infer", "train")}}
-    print(
-        f"\n{size}, CR / π0.5 (mode {args.compile_mode}): {'':<4}{'infer':>8}{'train':>8}   π0.5 s: infer, train"
-    )
+        action_only = cr_config(
+            size, slots=0, use_chunk_causal_mask=False, **switches(args), **compile_settings
+        )
+        rows = measure(
+            {"pi05": ("pi05", config), "cr": ("cr", config), "cr_action_only": ("cr", action_only)}, args
+        )
+        ratios = {
+            name: {k: rows[name][f"{k}_ratio"] for k in ("infer", "train")}
+            for name in ("cr", "cr_action_only")
+        }
+        out[label] = {"rows": rows, "cr/pi05": ratios["cr"], "cr_action_only/pi05": ratios["cr_action_only"]}
+    print(f"\n{size} (mode {args.compile_mode}):{'':<17}{'infer':>8}{'train':>8}   π0.5 s: infer, train")
     for label, table in out.items():
         pi05 = table["rows"]["pi05"]
-        print(
-            f"{'':<{len(size) + 2}}{label:<24}{table['cr/pi05']['infer']:>8.3f}{table['cr/pi05']['train']:>8.3f}"
-            f"   {pi05['infer_s']:.4f}, {pi05['train_s']:.4f}"
-        )
+        for name in ("cr", "cr_action_only"):
+            ratio = table[f"{name}/pi05"]
+            print(
+                f"  {label:<9}{name + ' / π0.5':<24}{ratio['infer']:>8.3f}{ratio['train']:>8.3f}"
+                f"   {pi05['infer_s']:.4f}, {pi05['train_s']:.4f}"
+            )
     return out
 
 
