@@ -132,6 +132,12 @@ def check_instructions(specs: RemotePolicyConfig, config: CRPolicyServerConfig, 
             raise Refused(
                 invalid, f"{key} has shape {sent[key]['shape']}; the served policy reads {wanted.shape}"
             )
+    cameras = sorted(served.image_features)
+    for key, feature in features.items():  # LeRobot resizes each sent camera to the policy's own
+        if feature["dtype"] in ("image", "video") and key not in cameras:
+            raise Refused(
+                invalid, f"lerobot_features has {key!r}, which the served policy does not read ({cameras})"
+            )
 
 
 def well_formed_feature(feature) -> bool:

@@ -170,6 +170,9 @@ def test_policy_server_refuses_what_it_does_not_serve(tmp_path):
     three_motors = hw_to_dataset_features(
         {**ROBOT_FEATURES, "wrist.pos": float}, "observation", use_video=False
     )
+    two_cameras = hw_to_dataset_features(
+        {**ROBOT_FEATURES, "wrist": (8, 8, 3)}, "observation", use_video=False
+    )
     flags = ("--max_observation_mb=1", "--observation_timeout_s=3")
     with policy_server(tmp_path, checkpoint, *flags) as (stub, logs):
         stub.Ready(services_pb2.Empty())
@@ -199,6 +202,11 @@ def test_policy_server_refuses_what_it_does_not_serve(tmp_path):
             ({"actions_per_chunk": 17}, grpc.StatusCode.INVALID_ARGUMENT, "chunk_size 16"),
             ({"lerobot_features": {}}, grpc.StatusCode.INVALID_ARGUMENT, "lacks 'observation.images.front'"),
             ({"lerobot_features": three_motors}, grpc.StatusCode.INVALID_ARGUMENT, "shape (3,)"),
+            (
+                {"lerobot_features": two_cameras},
+                grpc.StatusCode.INVALID_ARGUMENT,
+                "'observation.images.wrist'",
+            ),
         ):
             error = refusal(stub.SendPolicyInstructions, instructions(checkpoint, **overrides))
             assert error.code() == code and named in error.details(), (overrides, error.details())
