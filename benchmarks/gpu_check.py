@@ -35,8 +35,8 @@ from memory_cr import (
     INFERENCE,
     MODELS,
     RECIPES,
-    LiveBytes,
     build,
+    counted_step,
     inference_call,
     measure,
     training_step,
@@ -108,16 +108,7 @@ def training_peak(model: str, size: str, recipe: str, batch: int, device: str) -
         _sync(device)
         peak = torch.cuda.max_memory_allocated()
     else:
-        counter = LiveBytes()
-        state = [
-            t for s in runner.optimizer.state.values() for t in s.values() if isinstance(t, torch.Tensor)
-        ]
-        residuals = list(module._ema.residuals.values()) if getattr(module, "_ema", None) else []
-        for tensor in (*module.parameters(), *module.buffers(), *state, *residuals, *data.values()):
-            counter.track(tensor)
-        with counter:
-            step()
-        peak = counter.peak
+        _, peak = counted_step(runner, module, data, step)
     teacher = None if before is None else teacher_moves(module, before)
     return {"peak_bytes": peak, "estimate_bytes": estimate(size, recipe, batch, model)}, teacher
 

@@ -173,13 +173,9 @@ def measure_inference(size: str, model: str, meta: bool) -> dict:
     return {"start_bytes": start, "peak_bytes": counter.peak, "step_bytes": counter.peak - start}
 
 
-def measure(size: str, recipe: str, batch_size: int, model: str, meta: bool) -> dict:
-    if recipe == INFERENCE:
-        return measure_inference(size, model, meta)
-    runner, module, config = build(model, size, recipe, "meta" if meta else "cpu")
-    batch, train = training_step(model, runner, config, batch_size)
-    with MetaItems():  # warm-up: AdamW state, CR's teacher
-        train()
+def counted_step(runner, module, batch: dict, train) -> tuple[int, int]:
+    """(start, peak) live bytes of one `train()`: what lives before it (weights, buffers, AdamW
+    state, the EMA residuals, the batch) counts from the start."""
     ema = getattr(module, "_ema", None)
     residuals = list(ema.residuals.values()) if ema is not None else []
     state = [
@@ -191,9 +187,21 @@ def measure(size: str, recipe: str, batch_size: int, model: str, meta: bool) -> 
     start = counter.current
     with counter:
         train()
-    peak = counter.peak
+    return start, counter.peak
+
+
+def measure(size: str, recipe: str, batch_size: int, model: str, meta: bool) -> dict:
+    if recipe == INFERENCE:
+        return measure_inference(size, model, meta)
+    runner, module, config = build(model, size, recipe, "meta" if meta else "cpu")
+    batch, train = training_step(model, runner, config, batch_size)
+    with MetaItems():  # warm-up: AdamW state, CR's teacher
+        train()
+    start, peak = counted_step(runner, module, batch, train)
+    ema = getattr(module, "_ema", None)
     teacher = 0  # what the EMA teacher adds: its own (trained) weights and the bf16 residuals
     if ema is not None:
+        residuals = ema.residuals.values()
         teacher = sum(t.numel() * t.element_size() for t in (*ema.trained_state().values(), *residuals))
     return {"start_bytes": start, "peak_bytes": peak, "step_bytes": peak - start, "teacher_bytes": teacher}
 

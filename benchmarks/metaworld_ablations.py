@@ -126,12 +126,17 @@ def git_commit() -> str:
     ).stdout.strip()
 
 
+def final_checkpoint(out: Path, variant: str, seed: int, steps: int) -> Path:
+    """Where a variant's training run saves its last step (complete once it exists)."""
+    return out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+
+
 def train_variant(out: Path, variant: str, seed: int, steps: int) -> Path:
     """The variant's checkpoint: reused when complete, resumed when a run stopped half-way. The
     commit it was trained at is kept beside it (`train_commit`), for the rows to name."""
     train_dir = out / f"{variant}-seed{seed}" / "train"
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
-    final = train_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+    final = final_checkpoint(out, variant, seed, steps)
     if final.exists():
         return checkpoint
     if checkpoint.exists():
@@ -195,9 +200,7 @@ def calibrate(out: Path, steps: int, episodes: int, variants: list[str], seeds: 
     done = {(r["variant"], r["seed"], r["strength"], r["episodes_per_task"]) for r in rows(CALIBRATION)}
     for variant in variants:
         for seed in seeds:
-            final = (
-                out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
-            )
+            final = final_checkpoint(out, variant, seed, steps)
             if not final.exists():
                 print(f"calibrate: {variant} seed {seed} is not trained ({final}): skipped", flush=True)
                 continue
@@ -243,11 +246,11 @@ def score_companion(out: Path, steps: int, variants: list[str], seeds: list[int]
     done = {(r["variant"], r["seed"], r["strength"]) for r in rows(COMPANION)}
     for variant in variants:
         for seed in seeds:
-            final = (
-                out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
-            )
+            final = final_checkpoint(out, variant, seed, steps)
+            if not final.exists():
+                continue
             for perturbation, strength in graded_shifts():
-                if not final.exists() or (variant, seed, strength) in done:
+                if (variant, seed, strength) in done:
                     continue
                 error = flow_matching_scores(str(final), str(held_out_root(out, strength)), 8, 32)
                 train_commit = (out / f"{variant}-seed{seed}" / "train_commit").read_text().strip()
@@ -267,9 +270,7 @@ def score_reusability(out: Path, steps: int, variants: list[str], seeds: list[in
     done = {(r["variant"], r["seed"], r["consumer"]) for r in rows(REUSABILITY)}
     for variant in variants:
         for seed in seeds:
-            final = (
-                out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
-            )
+            final = final_checkpoint(out, variant, seed, steps)
             if not final.exists():
                 continue
             for consumer in consumers_of(PreTrainedConfig.from_pretrained(final)):

@@ -14,14 +14,15 @@ clients send, so a crafted pickle runs a shell command on it. This entry point r
   chunk are checked against the checkpoint (INVALID_ARGUMENT);
 - an observation stream is bounded in size (`--max_observation_mb`) and time
   (`--observation_timeout_s`).
-LeRobot's handlers then run as they are, on bytes this server pickled from the checked messages.
+LeRobot's instructions handler then runs as it is, on bytes this server pickled from the checked
+`RemotePolicyConfig`; a checked observation goes straight to LeRobot's queue (`_enqueue_observation`).
 It binds loopback (`localhost`) unless `--host` says otherwise: no authentication and no
 encryption, so anyone who reaches the port can drive the policy (README, "Serve").
 """
 
 import ipaddress
 import math
-import pickle  # only to re-serialise checked messages for LeRobot's handlers; never to load
+import pickle  # only to re-serialise a checked RemotePolicyConfig for LeRobot's handler; never to load
 import threading
 from concurrent import futures
 from dataclasses import dataclass, field
@@ -38,7 +39,7 @@ from lerobot.async_inference.policy_server import PolicyServer
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.transport import services_pb2, services_pb2_grpc
-from lerobot.transport.utils import MAX_MESSAGE_SIZE, send_bytes_in_chunks
+from lerobot.transport.utils import MAX_MESSAGE_SIZE
 
 import lerobot_policy_cr  # noqa: F401  registers the cr config and processor steps
 from lerobot_policy_cr import safe_pickle
@@ -217,13 +218,15 @@ class CRPolicyServer(PolicyServer):
         return super().SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(specs)), context)
 
     def SendObservations(self, request_iterator, context):
+        """LeRobot's handler, minus its plain `pickle.loads` (and the FPS figures it only logs):
+        the checked observation goes to LeRobot's `_enqueue_observation` directly."""
         try:
             observation = self._load(self._receive(request_iterator, context), TimedObservation)
             check_observation(observation, self.lerobot_features)
         except Refused as refused:
             self._refuse(context, refused)
-        checked = send_bytes_in_chunks(pickle.dumps(observation), services_pb2.Observation, silent=True)
-        return super().SendObservations(checked, context)
+        self._enqueue_observation(observation)
+        return services_pb2.Empty()
 
     def _receive(self, request_iterator, context) -> bytes:
         """The bytes of one chunked observation; refused past `max_observation_mb`, and the stream
