@@ -119,6 +119,34 @@ def paired_differences(
     return "\n".join(lines)
 
 
+def episode_noise(rows: list[dict], candidate: str = CANDIDATE, reference: str = REFERENCE) -> str:
+    """How much of the per-seed differences' spread is the episodes' own noise, per shift. For a
+    pair (seed) j with episode differences d_ij = 100 (success of candidate − of reference) on
+    the same episode i (task and index), the seed's difference is D_j = mean_i d_ij. The share is
+    mean_j [var_i(d_ij) / n_j] / var_j(D_j), both with ddof = 1: near 1, a seed's difference is
+    mostly which episodes succeeded, and more episodes per cell narrow the interval as more
+    seeds would; near 0, the models themselves differ from seed to seed."""
+    by_key = {(r["variant"], r["seed"], shift_name(r["perturbation"], r["strength"])): r for r in rows}
+    shares = []
+    for shift in dict.fromkeys(shift_name(r["perturbation"], r["strength"]) for r in rows):
+        seeds = sorted({s for v, s, x in by_key if x == shift and v == candidate}
+                       & {s for v, s, x in by_key if x == shift and v == reference})  # fmt: skip
+        if len(seeds) < 2:
+            continue
+        within, means = [], []
+        for seed in seeds:
+            ours = by_key[(candidate, seed, shift)]["episode_successes"]
+            theirs = by_key[(reference, seed, shift)]["episode_successes"]
+            d = 100.0 * np.concatenate([np.subtract(ours[task], theirs[task], dtype=float) for task in ours])
+            within.append(d.var(ddof=1) / len(d))
+            means.append(d.mean())
+        shares.append(f"{shift} {np.mean(within) / np.var(means, ddof=1):.2f}")
+    return (
+        f"Episode noise in the paired differences (the episodes' variance of a seed's mean difference, "
+        f"averaged over seeds, over the variance of the per-seed differences): {'; '.join(shares)}."
+    )
+
+
 def robustness_curve(rows: list[dict], figure_path: Path) -> Path:
     """Success against the graded shift's strength (`none` is strength 0): one line and 95 % CI
     band per variant."""
@@ -239,7 +267,7 @@ def render_all(readme: Path = README) -> str:
     written = []
     if EVIDENCE_RESULTS.exists():
         rows = read_rows(EVIDENCE_RESULTS)
-        tables = success_table(rows) + "\n\n" + paired_differences(rows)
+        tables = "\n\n".join([success_table(rows), paired_differences(rows), episode_noise(rows)])
         robustness_curve(rows, EVIDENCE_RESULTS.with_suffix(".png"))
         write_section(readme, "evidence", tables)
         written.append(tables)

@@ -77,6 +77,22 @@ def test_paired_difference_is_a_t_interval_over_the_seeds_both_variants_have():
     assert lines[2] == "| none | 40.0 | +10.0 | [-14.8, +34.8] | 3 | +10.0, +0.0, +20.0 | 14 |"
 
 
+def test_episode_noise_is_the_episode_variance_of_a_seed_mean_over_the_per_seed_variance():
+    from render_ablations import episode_noise
+
+    def row(variant, seed, strength, a, b):
+        return {"variant": variant, "seed": seed, "perturbation": "position_widened", "strength": strength,
+                "episode_successes": {"task-a": a, "task-b": b}}  # fmt: skip
+
+    rows = [row("full", 1, 0.2, [1, 1], [0, 0]), row("pi05_like", 1, 0.2, [0, 1], [0, 0]),
+            row("full", 2, 0.2, [1, 0], [0, 0]), row("pi05_like", 2, 0.2, [0, 0], [0, 1]),
+            row("full", 1, 0.5, [1, 1], [1, 1]), row("pi05_like", 1, 0.5, [0, 0], [0, 0])]  # fmt: skip
+    # seed 1: d = 100, 0, 0, 0: mean 25, var 7500 / 3 = 2500, / 4 episodes = 625
+    # seed 2: d = 100, 0, 0, -100: mean 0, var 20000 / 3, / 4 = 1666.67
+    # (625 + 1666.67) / 2 = 1145.83 over var(25, 0) = 312.5: 3.67; s = 0.5 has one seed, no share
+    assert episode_noise(rows).endswith(": widened 0.2 3.67.")
+
+
 def test_robustness_curve_and_sections_are_written(tmp_path):
     from render_ablations import robustness_curve, write_section
 
