@@ -10,9 +10,10 @@ command again. Two grids:
   same seed (the same data order) at one commit, at `none` and at the graded position shifts
   `STRENGTHS`, seed by seed; then the second tier (`SECOND_TIER`) at the same cells;
 - `ablations` (RESULTS): the ablation grid of issues 1-13, `none` and the ungraded families.
-Beside the rollouts, every trained checkpoint gets its held-out flow-matching error on expert
-episodes recorded at `none` and at each graded strength (COMPANION, no rollouts: `--companion`
-scores the checkpoints already trained).
+Beside the rollouts, every trained checkpoint of the evidence grid gets, on expert episodes
+recorded at `none` and at each graded strength, its held-out flow-matching error (COMPANION) and,
+with thoughts, its error from another sample's z (EVIDENCE_REUSABILITY); no rollouts:
+`--companion` scores the checkpoints already trained.
 Run two processes on different seeds with OMP_NUM_THREADS=1 each (2 cores): each trains a
 variant in ~5 min and evaluates a cell in ~2.5-4 min (benchmarks/README.md, "What a cell costs").
 
@@ -43,6 +44,7 @@ EVIDENCE_RESULTS = ROOT / "benchmarks" / "results" / "metaworld_evidence.jsonl"
 CALIBRATION = ROOT / "benchmarks" / "results" / "shift_calibration.jsonl"
 REUSABILITY = ROOT / "benchmarks" / "results" / "metaworld_reusability.jsonl"
 COMPANION = ROOT / "benchmarks" / "results" / "metaworld_fm_companion.jsonl"
+EVIDENCE_REUSABILITY = ROOT / "benchmarks" / "results" / "metaworld_evidence_reusability.jsonl"
 VARIANTS = {
     "full": [],
     # π0.5 at our scale: CR with every CR part off (π0.5's expert, one attention block over H).
@@ -260,25 +262,50 @@ def score_companion(out: Path, steps: int, variants: list[str], seeds: list[int]
                 print(f"companion {variant} seed {seed} s={strength}: {error:.4f}", flush=True)
 
 
-def score_reusability(out: Path, steps: int, variants: list[str], seeds: list[int]) -> None:
-    """REUSABILITY rows for every trained checkpoint with thoughts: on held-out data, the teacher's
-    L_verify and the student's own error from each code source (`consumers_of` its config)."""
+def score_reusability(
+    out: Path,
+    steps: int,
+    variants: list[str],
+    seeds: list[int],
+    results: Path,
+    shifts: list[tuple[str, float]],
+) -> None:
+    """Rows of `results` for every trained checkpoint with thoughts, at each of `shifts`: on the
+    held-out expert episodes of that shift (`held_out_root`), each consumer's flow-matching error
+    from the student's own codes, another sample's and z = 0 (`reusability_scores`; the teacher's
+    own-code error is L_verify). Is z read, and does it stay read under the shift?"""
     from lerobot.configs.policies import PreTrainedConfig
 
     from lerobot_policy_cr.reusability import consumers_of, reusability_scores
 
-    done = {(r["variant"], r["seed"], r["consumer"]) for r in rows(REUSABILITY)}
+    done = {(r["variant"], r["seed"], r["consumer"], r.get("strength", 0.0)) for r in rows(results)}
     for variant in variants:
         for seed in seeds:
             final = final_checkpoint(out, variant, seed, steps)
             if not final.exists():
                 continue
+            train_commit = (out / f"{variant}-seed{seed}" / "train_commit").read_text().strip()
             for consumer in consumers_of(PreTrainedConfig.from_pretrained(final)):
-                if (variant, seed, consumer) in done:
-                    continue
-                scores = reusability_scores(str(final), str(out / "held_out"), 8, 32, consumer)
-                append(REUSABILITY, {"variant": variant, "seed": seed, **scores, "commit": git_commit()})
-                print(f"reusability {variant} seed {seed}: {scores}", flush=True)
+                for perturbation, strength in shifts:
+                    if (variant, seed, consumer, strength) in done:
+                        continue
+                    root = held_out_root(out, strength)
+                    scores = reusability_scores(str(final), str(root), 8, 32, consumer)
+                    append(results, {"variant": variant, "seed": seed, "perturbation": perturbation,
+                                     "strength": strength, **scores, "train_commit": train_commit,
+                                     "commit": git_commit()})  # fmt: skip
+                    print(f"reusability {variant} seed {seed} s={strength}: {scores}", flush=True)
+
+
+def score_held_out(out: Path, grid: str, steps: int, variants: list[str], seeds: list[int]) -> None:
+    """The no-rollout scores of every trained checkpoint: the ablation grid's reusability in
+    distribution (REUSABILITY); the evidence grid's reusability (EVIDENCE_REUSABILITY) and
+    flow-matching error (COMPANION) at `none` and at every graded strength."""
+    if grid == "ablations":
+        score_reusability(out, steps, variants, seeds, REUSABILITY, [("none", 0.0)])
+        return
+    score_reusability(out, steps, variants, seeds, EVIDENCE_REUSABILITY, graded_shifts())
+    score_companion(out, steps, variants, seeds)
 
 
 def fill(
@@ -295,8 +322,7 @@ def fill(
     if not (out / "dataset" / "meta" / "info.json").exists():
         record(out / "dataset", TASKS.split(","), expert_episodes)
     record_held_out(out)  # other seeds than the training data, at every graded shift
-    score_reusability(out, steps, variants, seeds)
-    score_companion(out, steps, variants, seeds)
+    score_held_out(out, grid, steps, variants, seeds)
     results, cells = GRIDS[grid]
     done = {(r["variant"], r["seed"], r["perturbation"], r["strength"]) for r in rows(results)}
     for cell in cells():
@@ -305,8 +331,7 @@ def fill(
         row = run_cell(out, *cell, steps, episodes)
         append(results, row)
         print(f"{cell}: {row['overall_success']:.1f}% -> {results}", flush=True)
-        score_reusability(out, steps, variants, seeds)
-        score_companion(out, steps, variants, seeds)
+        score_held_out(out, grid, steps, variants, seeds)
 
 
 def main():
@@ -328,7 +353,7 @@ def main():
     parser.add_argument(
         "--companion",
         action="store_true",
-        help="only the held-out flow-matching error of trained checkpoints",
+        help="only the no-rollout scores of trained checkpoints (held-out error, reusability)",
     )
     args = parser.parse_args()
     variants = args.variants.split(",")
@@ -353,7 +378,7 @@ def main():
         calibrate(out, args.steps, args.episodes, variants, seeds, strengths)
     elif args.companion:
         record_held_out(out)
-        score_companion(out, args.steps, variants, seeds)
+        score_held_out(out, args.grid, args.steps, variants, seeds)
     else:
         fill(out, args.grid, args.steps, args.episodes, args.expert_episodes, variants, seeds)
 

@@ -18,7 +18,15 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-from metaworld_ablations import CALIBRATION, COMPANION, EVIDENCE, EVIDENCE_RESULTS, RESULTS, REUSABILITY
+from metaworld_ablations import (
+    CALIBRATION,
+    COMPANION,
+    EVIDENCE,
+    EVIDENCE_RESULTS,
+    EVIDENCE_REUSABILITY,
+    RESULTS,
+    REUSABILITY,
+)
 from metaworld_ablations import rows as read_rows
 from scipy import stats
 
@@ -217,6 +225,29 @@ def render_reusability(results: Path = REUSABILITY) -> str:
     return "\n".join(lines)
 
 
+def render_reusability_under_shift(results: Path = EVIDENCE_REUSABILITY) -> str:
+    """Markdown: per consumer and shift, the error from the student's own z, how much another
+    sample's z adds to it (shuffled − own, mean ± 95 % t interval over seeds) and the ratio
+    shuffled / own (mean over seeds): whether z stays read under the shift."""
+    cells = defaultdict(list)
+    for row in read_rows(results):
+        cells[(row["variant"], row["consumer"], shift_name(row["perturbation"], row["strength"]))].append(row)
+    lines = [
+        "| variant (consumer) | shift | own z | shuffled − own z | shuffled / own | seeds |",
+        "|---|---|---|---|---|---|",
+    ]
+    variants = list(dict.fromkeys(variant for variant, _, _ in cells))
+    for variant, consumer, shift in sorted(cells, key=lambda k: (variants.index(k[0]), k[1] != "teacher")):
+        runs = cells[(variant, consumer, shift)]
+        added = cell_text([r["shuffled"] - r["student"] for r in runs], 4).rsplit(" (", 1)[0]
+        ratio = np.mean([r["shuffled"] / r["student"] for r in runs])
+        own = np.mean([r["student"] for r in runs])
+        lines.append(
+            f"| {variant} ({consumer}) | {shift} | {own:.4f} | {added} | {ratio:.2f} | {len(runs)} |"
+        )
+    return "\n".join(lines)
+
+
 def companion_tracking(companion: list[dict], evidence: list[dict]) -> str:
     """Whether the held-out flow-matching error tracks closed-loop success, over the cells
     (variant, seed, strength) that have both: Spearman's rho of error against success over all
@@ -275,6 +306,10 @@ def render_all(readme: Path = README) -> str:
         companion = render_companion()
         write_section(readme, "companion", companion)
         written.append(companion)
+    if EVIDENCE_REUSABILITY.exists():
+        under_shift = render_reusability_under_shift()
+        write_section(readme, "reusability_under_shift", under_shift)
+        written.append(under_shift)
     if CALIBRATION.exists():
         calibration = success_table(read_rows(CALIBRATION))
         write_section(readme, "calibration", calibration)

@@ -156,6 +156,25 @@ def test_reusability_report_averages_each_code_source_over_seeds(tmp_path):
     ]
 
 
+def test_reusability_under_shift_is_what_another_sample_z_adds_per_consumer_and_shift(tmp_path):
+    from render_ablations import render_reusability_under_shift
+
+    def row(seed, consumer, perturbation, strength, own, shuffled):
+        return {"variant": "full", "seed": seed, "consumer": consumer, "perturbation": perturbation,
+                "strength": strength, "student": own, "shuffled": shuffled, "zero": 0.9}  # fmt: skip
+
+    results = tmp_path / "reuse.jsonl"
+    rows = [row(1, "student", "position_widened", 0.2, 0.2, 0.25),
+            row(1, "teacher", "none", 0.0, 0.1, 0.3), row(2, "teacher", "none", 0.0, 0.2, 0.3)]  # fmt: skip
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    # teacher at none: added 0.2 and 0.1, mean 0.15, s = 0.0707, t(0.975, 1) = 12.706: ± 0.6353;
+    # ratios 3 and 1.5: 2.25
+    assert render_reusability_under_shift(results).splitlines()[2:] == [
+        "| full (teacher) | none | 0.1500 | 0.1500 ± 0.6353 | 2.25 | 2 |",
+        "| full (student) | widened 0.2 | 0.2000 | 0.0500 ± – | 1.25 | 1 |",
+    ]
+
+
 def test_libero_pro_table_has_the_paper_layout_and_suite_means_of_complete_suites(tmp_path):
     sys.path.insert(0, str(EXAMPLES / "libero"))
     from render_libero_pro import load, render
