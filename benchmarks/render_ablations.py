@@ -137,8 +137,9 @@ def episode_noise(rows: list[dict], candidate: str = CANDIDATE, reference: str =
     by_key = {(r["variant"], r["seed"], shift_name(r["perturbation"], r["strength"])): r for r in rows}
     shares = []
     for shift in dict.fromkeys(shift_name(r["perturbation"], r["strength"]) for r in rows):
-        seeds = sorted({s for v, s, x in by_key if x == shift and v == candidate}
-                       & {s for v, s, x in by_key if x == shift and v == reference})  # fmt: skip
+        seeds = sorted(
+            s for v, s, x in by_key if (v, x) == (candidate, shift) and (reference, s, x) in by_key
+        )
         if len(seeds) < 2:
             continue
         within, means = [], []
@@ -239,11 +240,12 @@ def render_reusability_under_shift(results: Path = EVIDENCE_REUSABILITY) -> str:
     variants = list(dict.fromkeys(variant for variant, _, _ in cells))
     for variant, consumer, shift in sorted(cells, key=lambda k: (variants.index(k[0]), k[1] != "teacher")):
         runs = cells[(variant, consumer, shift)]
-        added = cell_text([r["shuffled"] - r["student"] for r in runs], 4).rsplit(" (", 1)[0]
+        added, half = ci95([r["shuffled"] - r["student"] for r in runs])
         ratio = np.mean([r["shuffled"] / r["student"] for r in runs])
         own = np.mean([r["student"] for r in runs])
+        interval = "–" if np.isnan(half) else f"{half:.4f}"
         lines.append(
-            f"| {variant} ({consumer}) | {shift} | {own:.4f} | {added} | {ratio:.2f} | {len(runs)} |"
+            f"| {variant} ({consumer}) | {shift} | {own:.4f} | {added:.4f} ± {interval} | {ratio:.2f} | {len(runs)} |"
         )
     return "\n".join(lines)
 
