@@ -27,7 +27,6 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -35,16 +34,22 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))
 
+from grid_results import (
+    CALIBRATION,
+    COMPANION,
+    EVIDENCE,
+    EVIDENCE_RESULTS,
+    EVIDENCE_REUSABILITY,
+    RESULTS,
+    REUSABILITY,
+    append,
+    git_commit,
+    rows,
+)
 from metaworld_main import TASKS, eval_flags, lerobot, train_flags
 
 from lerobot_policy_cr.envs.configuration_metaworld import GRADED
 
-RESULTS = ROOT / "benchmarks" / "results" / "metaworld_ablations.jsonl"
-EVIDENCE_RESULTS = ROOT / "benchmarks" / "results" / "metaworld_evidence.jsonl"
-CALIBRATION = ROOT / "benchmarks" / "results" / "shift_calibration.jsonl"
-REUSABILITY = ROOT / "benchmarks" / "results" / "metaworld_reusability.jsonl"
-COMPANION = ROOT / "benchmarks" / "results" / "metaworld_fm_companion.jsonl"
-EVIDENCE_REUSABILITY = ROOT / "benchmarks" / "results" / "metaworld_evidence_reusability.jsonl"
 VARIANTS = {
     "full": [],
     # π0.5 at our scale: CR with every CR part off (π0.5's expert, one attention block over H).
@@ -69,7 +74,6 @@ VARIANTS = {
 # 50 / 37 / 17 %. So 0.2 is where pi05_like is nearest 35 % (the shift whose paired CI
 # sets the number of seeds), 0.5 is the middle of its fall and 1 is its floor.
 STRENGTHS = (0.2, 0.5, 1.0)
-EVIDENCE = ("pi05_like", "full")  # the paired comparison, its reference first
 SECOND_TIER = ("no_thoughts", "no_gaussian_latent", "random_wae_init")
 LEGACY = ("position", "object", "semantic", "task")  # ungraded: strength = ungraded_strength()
 SEEDS = tuple(range(1, 13))
@@ -77,6 +81,11 @@ PAIRED_SEEDS = SEEDS[:6]  # the minimum; seeds 7-12 until the paired CI is withi
 OLD_SEEDS = SEEDS[:3]  # the ablation grid of issues 1-13
 HELD_OUT_SEED = 100_000  # the expert recordings use seeds 0 .. 1000·len(TASKS)
 HELD_OUT_EPISODES = 3  # per task, at every shift
+# The first episode seed of every cell of these grids. (It meets the expert recordings: the
+# second task's demos were recorded from seeds 1000 + try, so at `none` most of drawer-open's
+# evaluation starts are training starts; the graded shifts draw other starts from them. The
+# from-base grid evaluates away from every recording seed: metaworld_from_base.EVAL_SEEDS.)
+EVAL_SEED = 1000
 
 
 def ungraded_strength(perturbation: str) -> float:
@@ -108,34 +117,18 @@ def ablation_cells() -> list[tuple[str, int, str, float]]:
 GRIDS = {"evidence": (EVIDENCE_RESULTS, evidence_cells), "ablations": (RESULTS, ablation_cells)}
 
 
-def rows(results: Path) -> list[dict]:
-    return (
-        [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
-        if results.exists()
-        else []
-    )
-
-
-def append(results: Path, row: dict) -> None:
-    results.parent.mkdir(parents=True, exist_ok=True)
-    with results.open("a") as file:
-        file.write(json.dumps(row) + "\n")
-
-
-def git_commit() -> str:
-    return subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], check=True, capture_output=True, text=True, cwd=ROOT
-    ).stdout.strip()
-
-
 def final_checkpoint(out: Path, variant: str, seed: int, steps: int) -> Path:
     """Where a variant's training run saves its last step (complete once it exists)."""
     return out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
 
 
-def train_variant(out: Path, variant: str, seed: int, steps: int) -> Path:
-    """The variant's checkpoint: reused when complete, resumed when a run stopped half-way. The
-    commit it was trained at is kept beside it (`train_commit`), for the rows to name."""
+def train_variant(
+    out: Path, variant: str, seed: int, steps: int, flags: list[str], save_freq: int | None = None
+) -> Path:
+    """The variant's checkpoint, trained on out/dataset with the main job's flags and `flags`:
+    reused when complete, resumed when a run stopped half-way (checkpoints every `save_freq`
+    steps, default half the run). The commit it was trained at is kept beside it
+    (`train_commit`), for the rows to name."""
     train_dir = out / f"{variant}-seed{seed}" / "train"
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
     final = final_checkpoint(out, variant, seed, steps)
@@ -147,17 +140,20 @@ def train_variant(out: Path, variant: str, seed: int, steps: int) -> Path:
         shutil.rmtree(train_dir, ignore_errors=True)
         train_dir.parent.mkdir(parents=True, exist_ok=True)
         (train_dir.parent / "train_commit").write_text(git_commit() + "\n")
-        flags = train_flags(out / "dataset", train_dir, steps, seed, save_freq=steps // 2)
-        lerobot("lerobot-train", *flags, *VARIANTS[variant])
+        main_flags = train_flags(out / "dataset", train_dir, steps, seed, save_freq=save_freq or steps // 2)
+        lerobot("lerobot-train", *main_flags, *flags)
     return checkpoint
 
 
-def evaluate(checkpoint: Path, eval_dir: Path, perturbation: str, strength: float, episodes: int) -> dict:
-    """One stock lerobot-eval over the three tasks (episode seeds from 1000, as every cell); the
-    row's success fields, each episode's success included (cells pair episode by episode)."""
+def evaluate(
+    checkpoint: Path, eval_dir: Path, perturbation: str, strength: float, episodes: int, eval_seed: int
+) -> dict:
+    """One stock lerobot-eval over the three tasks (episode seeds from `eval_seed`, the same for
+    every cell of a grid); the row's success fields, each episode's success included (cells pair
+    episode by episode)."""
     shutil.rmtree(eval_dir, ignore_errors=True)
     start = time.time()
-    flags = eval_flags(checkpoint, eval_dir, TASKS, perturbation, episodes, episodes)
+    flags = eval_flags(checkpoint, eval_dir, TASKS, perturbation, episodes, episodes, eval_seed)
     lerobot("lerobot-eval", *flags, *([f"--env.strength={strength}"] if perturbation in GRADED else []))
     info = json.loads((eval_dir / "eval_info.json").read_text())
     return {
@@ -172,7 +168,14 @@ def evaluate(checkpoint: Path, eval_dir: Path, perturbation: str, strength: floa
 
 
 def cell_row(
-    checkpoint: Path, eval_dir: Path, variant: str, seed: int, perturbation: str, strength, episodes
+    checkpoint: Path,
+    eval_dir: Path,
+    variant: str,
+    seed: int,
+    perturbation: str,
+    strength,
+    episodes,
+    eval_seed: int = EVAL_SEED,
 ):
     """Evaluate a trained checkpoint and return the row: the cell, its success fields, the commit
     the checkpoint was trained at (`train_variant`) and the commit evaluating it."""
@@ -181,7 +184,8 @@ def cell_row(
         "seed": seed,
         "perturbation": perturbation,
         "strength": strength,
-        **evaluate(checkpoint, eval_dir, perturbation, strength, episodes),
+        "eval_seed": eval_seed,
+        **evaluate(checkpoint, eval_dir, perturbation, strength, episodes, eval_seed),
         "train_commit": (eval_dir.parent / "train_commit").read_text().strip(),
         "commit": git_commit(),
     }
@@ -190,7 +194,7 @@ def cell_row(
 def run_cell(
     out: Path, variant: str, seed: int, perturbation: str, strength: float, steps: int, episodes: int
 ) -> dict:
-    checkpoint = train_variant(out, variant, seed, steps)
+    checkpoint = train_variant(out, variant, seed, steps, VARIANTS[variant])
     eval_dir = out / f"{variant}-seed{seed}" / f"eval-{perturbation}-{strength:g}"
     row = cell_row(checkpoint, eval_dir, variant, seed, perturbation, strength, episodes)
     return row | {"train_steps": steps, "train_flags": VARIANTS[variant]}

@@ -18,16 +18,19 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-from metaworld_ablations import (
+from grid_results import (
+    BASE_RESULTS,
     CALIBRATION,
     COMPANION,
     EVIDENCE,
     EVIDENCE_RESULTS,
     EVIDENCE_REUSABILITY,
+    FROM_BASE_RESULTS,
+    LATENT_CALIBRATION,
     RESULTS,
     REUSABILITY,
 )
-from metaworld_ablations import rows as read_rows
+from grid_results import rows as read_rows
 from scipy import stats
 
 from lerobot_policy_cr.envs.configuration_metaworld import GRADED
@@ -56,6 +59,48 @@ def cell_text(values: list[float], digits: int = 1) -> str:
         return "–"
     mean, half = ci95(values)
     return f"{mean:.{digits}f} ± {'–' if np.isnan(half) else f'{half:.{digits}f}'} (n={len(values)})"
+
+
+def merge_eval_seeds(rows: list[dict]) -> list[dict]:
+    """One row per (variant, seed, shift) of rows that carry an `eval_seed` (the from-base grid
+    evaluates every checkpoint on each set of episode seeds): `overall_success` is the mean over
+    its sets, `episode_successes` their episodes joined per task. A cell lacking one of the
+    sets that some cell has is left out until it has them all, so that every cell averages the
+    same episodes."""
+    sets = sorted({r["eval_seed"] for r in rows})
+    cells = defaultdict(dict)
+    for row in rows:
+        cells[(row["variant"], row["seed"], row["perturbation"], row["strength"])][row["eval_seed"]] = row
+    merged = []
+    for by_set in cells.values():
+        if sorted(by_set) != sets:
+            continue
+        parts = [by_set[e] for e in sets]
+        successes = {
+            t: [x for p in parts for x in p["episode_successes"][t]] for t in parts[0]["episode_successes"]
+        }
+        overall = float(np.mean([p["overall_success"] for p in parts]))
+        merged.append(
+            parts[0] | {"overall_success": overall, "episode_successes": successes, "eval_seed": sets}
+        )
+    return merged
+
+
+def base_table(rows: list[dict]) -> str:
+    """Markdown: the base's success on each of its own tasks and their mean, per training length."""
+    lengths = sorted({r["train_steps"] for r in rows})
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    success = {(r["task"], r["train_steps"]): r["success"] for r in rows}
+    lines = [
+        "| task | " + " | ".join(f"{n} steps" for n in lengths) + " |",
+        "|---" * (len(lengths) + 1) + "|",
+    ]
+    for task in tasks:
+        cells = [f"{success[(task, n)]:.0f}" if (task, n) in success else "–" for n in lengths]
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    means = [np.mean([success[(t, n)] for t in tasks if (t, n) in success]) for n in lengths]
+    lines.append("| **mean** | " + " | ".join(f"**{m:.1f}**" for m in means) + " |")
+    return "\n".join(lines)
 
 
 def by_cell(rows: list[dict], field: str = "overall_success") -> dict[tuple[str, str], dict[int, float]]:
@@ -312,6 +357,22 @@ def render_all(readme: Path = README) -> str:
         under_shift = render_reusability_under_shift()
         write_section(readme, "reusability_under_shift", under_shift)
         written.append(under_shift)
+    if BASE_RESULTS.exists():
+        base = base_table(read_rows(BASE_RESULTS))
+        write_section(readme, "base", base)
+        written.append(base)
+    if FROM_BASE_RESULTS.exists():
+        rows = merge_eval_seeds(read_rows(FROM_BASE_RESULTS))
+        tables = "\n\n".join([success_table(rows), paired_differences(rows), episode_noise(rows)])
+        robustness_curve(rows, FROM_BASE_RESULTS.with_suffix(".png"))
+        write_section(readme, "from_base", tables)
+        written.append(tables)
+    if LATENT_CALIBRATION.exists():
+        latent = success_table(
+            [r | {"variant": f"full d_z={r['latent_dim']}"} for r in read_rows(LATENT_CALIBRATION)]
+        )
+        write_section(readme, "latent_calibration", latent)
+        written.append(latent)
     if CALIBRATION.exists():
         calibration = success_table(read_rows(CALIBRATION))
         write_section(readme, "calibration", calibration)

@@ -56,7 +56,17 @@ def train_flags(
     ]
 
 
-def eval_flags(checkpoint: Path, output_dir: Path, tasks: str, perturbation: str, episodes: int, batch: int):
+def eval_flags(
+    checkpoint: Path,
+    output_dir: Path,
+    tasks: str,
+    perturbation: str,
+    episodes: int,
+    batch: int,
+    seed: int = 1000,
+) -> list[str]:
+    """lerobot-eval flags: `episodes` per task, episode i seeded `seed + i` (the same starts for
+    every checkpoint)."""
     return [
         f"--policy.path={checkpoint}",
         "--policy.device=cpu",
@@ -65,7 +75,7 @@ def eval_flags(checkpoint: Path, output_dir: Path, tasks: str, perturbation: str
         f"--env.perturbation={perturbation}",
         f"--eval.n_episodes={episodes}",
         f"--eval.batch_size={batch}",
-        "--seed=1000",
+        f"--seed={seed}",
         f"--output_dir={output_dir}",
     ]
 

@@ -10,7 +10,10 @@ A checkpoint directory (or Hub repo) holds
   trained weights and the EMA's bfloat16 residuals (keys `ema_residual.*`).
 
 Loading is strict: a missing or unexpected weight is an error, except the CR-only modules of a
-π0.5 warm start (`CR_ONLY_KEYS`), which are listed in the log.
+warm start (`CR_ONLY_KEYS`), which are listed in the log. A warm start loads a checkpoint without
+the thought interface (π0.5's, or a CR base trained with use_thoughts=false) into a policy with
+one: it begins a new run, so the base's step counter and noise stream are not loaded and the
+teacher starts as the loaded student.
 """
 
 import logging
@@ -41,8 +44,9 @@ BUFFERS_FILE = "policy_buffers.safetensors"
 EMA_RESIDUAL = "ema_residual."  # teacher.safetensors keys of the EMA's bfloat16 residuals
 # Keys a π0.5 checkpoint cannot have: the thought interface, the curriculum's step counter and
 # the training noise stream.
+THOUGHT_KEYS = "model.thoughts."
 POLICY_BUFFERS = ("training_step", "rng_state")
-CR_ONLY_KEYS = ("model.thoughts.", *POLICY_BUFFERS)
+CR_ONLY_KEYS = (THOUGHT_KEYS, *POLICY_BUFFERS)
 HUB_KWARGS = ("revision", "cache_dir", "token", "force_download", "local_files_only")
 
 
@@ -113,10 +117,11 @@ def load_teacher(ema: EMA, teacher_file: str, device: str, shared: dict[str, Ten
 
 
 def load_policy(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwargs: dict):
-    """A CR checkpoint, or a warm start from a π0.5 checkpoint (`lerobot/pi05_base` or a dir).
+    """A CR checkpoint, or a warm start from a checkpoint without the thought interface (π0.5's,
+    `lerobot/pi05_base` or a dir, or a CR base trained with use_thoughts=false).
 
-    Strict: from a CR checkpoint nothing may be missing; from π0.5 only the CR-only modules
-    (`CR_ONLY_KEYS`). Any unexpected key is an error. The teacher file is only located here: the
+    Strict: from a CR checkpoint with thoughts nothing may be missing; from a warm start only the
+    CR-only modules (`CR_ONLY_KEYS`). Any unexpected key is an error. The teacher file is only located here: the
     policy reads it when it first trains (resume), else the teacher starts as the student.
     """
     if checkpoint_file(name_or_path, ADAPTER_CONFIG_FILE, hub_kwargs, required=False):
@@ -131,7 +136,13 @@ def load_policy(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwa
 
 def load_student_state(policy, state: dict[str, Tensor], source) -> list[str]:
     """A model.safetensors state (CR's, or π0.5's in LeRobot's or openpi's key names) into the
-    policy's student, strictly; returns the CR-only keys a π0.5 state lacked (logged).
+    policy's student, strictly; returns the CR-only keys the state lacked (logged).
+
+    Two kinds of state may lack CR-only keys: π0.5's (none of them), and a warm start's, a state
+    without the thought interface loaded into a policy with one. A warm start begins a new run:
+    the state's buffers (`POLICY_BUFFERS`, the curriculum's step and the noise stream of the run
+    that trained it) are not loaded, so the thought curriculum starts at step 0 and the noise
+    follows this run's seed. Any other state loads whole (a resume continues exactly).
 
     π0.5's own key fixes run first (`_fix_pytorch_state_dict_keys`): among them the VLM's token
     embedding, which `lerobot/pi05_base` does not store (openpi's converter keeps one name per
@@ -140,11 +151,14 @@ def load_student_state(policy, state: dict[str, Tensor], source) -> list[str]:
     state = policy._fix_pytorch_state_dict_keys(state, policy.config)
     state = {k if k.startswith(("model.", *POLICY_BUFFERS)) else f"model.{k}": v for k, v in state.items()}
     from_pi05 = not any(k.startswith(CR_ONLY_KEYS) for k in state)
+    warm_start = policy.model.thoughts is not None and not any(k.startswith(THOUGHT_KEYS) for k in state)
+    if warm_start:
+        state = {k: v for k, v in state.items() if k not in POLICY_BUFFERS}
     missing = load_state_dict_strictly(
-        policy, state, allowed_missing=CR_ONLY_KEYS if from_pi05 else (), exclude=("teacher.",)
+        policy, state, allowed_missing=CR_ONLY_KEYS if from_pi05 or warm_start else (), exclude=("teacher.",)
     )
     if missing:
-        logging.info("Warm start from π0.5 %s: new CR modules %s", source, sorted(missing))
+        logging.info("Warm start from %s: new CR modules %s (a new run from step 0)", source, sorted(missing))
     return missing
 
 

@@ -3,6 +3,7 @@ import json
 import pytest
 import torch
 from huggingface_hub import save_torch_state_dict
+from safetensors.torch import load_file, save_file
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
 
@@ -73,6 +74,54 @@ def test_pi05_checkpoint_warm_starts_student_and_teacher_strictly(tmp_path, capl
         assert torch.equal(loaded.teacher.state_dict()[key.removeprefix("model.")], value)
     assert torch.equal(loaded.model.thoughts.slot_queries, fresh.model.thoughts.slot_queries)  # fresh init
     assert int(loaded.training_step) == 0
+
+
+def test_pi05_like_checkpoint_warm_starts_cr_as_a_new_run_with_the_base_as_teacher(tmp_path, caplog):
+    """A CR base trained without thoughts (the grid's `pi05_like` base): CR's modules start new,
+    everything else loads, the run starts at step 0 with its own noise stream, and the teacher
+    starts as the base."""
+    base = trained_policy(use_thoughts=False, use_chunk_causal_mask=False)
+    base.save_pretrained(tmp_path)
+    base_state = {k: v for k, v in base.state_dict().items() if k.startswith("model.")}
+    config = tiny_config()
+    torch.manual_seed(5)
+    fresh = CRPolicy(config)
+    torch.manual_seed(5)
+    with caplog.at_level("INFO"):
+        loaded = CRPolicy.from_pretrained(tmp_path, config=config)
+    assert "new CR modules" in caplog.text and "model.thoughts.slot_queries" in caplog.text
+    new = set(loaded.state_dict()) - set(base.state_dict())
+    assert new and all(k.startswith("model.thoughts.") for k in new)
+    for key in new:
+        assert torch.equal(loaded.state_dict()[key], fresh.state_dict()[key])  # a fresh init
+    for key, value in base_state.items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    assert int(base.training_step) == 2 and int(loaded.training_step) == 0
+    assert torch.equal(loaded.rng_state, fresh.rng_state) and not torch.equal(
+        loaded.rng_state, base.rng_state
+    )
+    assert loaded.active_thought_slots == 2
+    loaded.train()
+    loaded(tiny_batch(config))  # the first training forward builds the teacher
+    teacher = loaded.teacher.state_dict()
+    for key, value in base_state.items():
+        assert torch.equal(teacher[key.removeprefix("model.")], value), key
+    for key in new:
+        assert torch.equal(teacher[key.removeprefix("model.")], fresh.state_dict()[key])
+
+    state = load_file(tmp_path / "model.safetensors")
+    state.pop("model.paligemma_with_expert.gemma_expert.model.layers.1.mlp.up_proj.weight")
+    save_file(state, tmp_path / "model.safetensors")
+    with pytest.raises(KeyError, match="up_proj"):
+        CRPolicy.from_pretrained(tmp_path, config=config)
+
+
+def test_pi05_like_checkpoint_resumes_whole(tmp_path):
+    """The same architecture is a resume: the step counter and the noise stream load too."""
+    base = trained_policy(use_thoughts=False, use_chunk_causal_mask=False)
+    base.save_pretrained(tmp_path)
+    loaded = CRPolicy.from_pretrained(tmp_path)
+    assert int(loaded.training_step) == 2 and torch.equal(loaded.rng_state, base.rng_state)
 
 
 @pytest.mark.parametrize("corruption", ["drop", "rename", "extra"])

@@ -209,3 +209,37 @@ def test_libero_pro_table_has_the_paper_layout_and_suite_means_of_complete_suite
         "67.0",
     ]  # libero_object: (90 + 50 + 100 + 28) / 4
     assert cells[-1] == "67.0"
+
+
+def test_eval_seed_sets_are_averaged_per_cell_and_partial_cells_wait():
+    from render_ablations import merge_eval_seeds
+
+    def row(variant, eval_seed, successes):
+        return {"variant": variant, "seed": 1, "perturbation": "none", "strength": 0.0, "eval_seed": eval_seed,
+                "overall_success": 100.0 * np.mean(successes), "episode_successes": {"a": successes}}  # fmt: skip
+
+    rows = [
+        row("full", 5000, [True, False]),
+        row("full", 6000, [True, True]),
+        row("pi05_like", 5000, [False, False]),
+    ]
+    (merged,) = merge_eval_seeds(rows)  # pi05_like lacks its 6000 set: left out
+    assert merged["variant"] == "full" and merged["overall_success"] == 75.0
+    assert merged["episode_successes"] == {"a": [True, False, True, True]} and merged["eval_seed"] == [
+        5000,
+        6000,
+    ]
+
+
+def test_base_table_lists_each_own_task_and_the_mean():
+    from render_ablations import base_table
+
+    rows = [{"task": "reach-v3", "success": 90.0, "train_steps": 6000},
+            {"task": "push-v3", "success": 40.0, "train_steps": 6000}]  # fmt: skip
+    assert base_table(rows).splitlines() == [
+        "| task | 6000 steps |",
+        "|---|---|",
+        "| reach-v3 | 90 |",
+        "| push-v3 | 40 |",
+        "| **mean** | **65.0** |",
+    ]

@@ -55,3 +55,30 @@ def test_lerobot_train_logs_cr_losses_saves_the_teacher_and_resumes(tiny_dataset
     straight, continued = load_file(final / "teacher.safetensors"), load_file(again / "teacher.safetensors")
     assert straight.keys() == continued.keys()
     assert all(torch.equal(straight[k], continued[k]) for k in straight)
+
+
+def test_lerobot_train_fine_tunes_cr_from_a_pi05_like_base(tiny_dataset, tokenizer_dir, tmp_path):
+    """`--policy.pretrained_path=<a pi05_like checkpoint>`, the path users take from
+    lerobot/pi05_base: CR's modules start new, the rest is the base, the curriculum starts at 0."""
+    repo_id, root = tiny_dataset
+    flags = [f"--policy.tokenizer_name={tokenizer_dir}", "--log_freq=1", "--seed=3"]
+    base_flags = ["--policy.use_thoughts=false", "--policy.use_chunk_causal_mask=false"]
+    run_cli("lerobot-train", *tiny_train_flags(repo_id, root, tmp_path / "base", steps=3), *flags, *base_flags,
+            cwd=tmp_path)  # fmt: skip
+    base = tmp_path / "base" / "checkpoints" / "000003" / "pretrained_model"
+    log = run_cli(
+        "lerobot-train",
+        *tiny_train_flags(repo_id, root, tmp_path / "tuned", steps=2),
+        *flags,
+        f"--policy.pretrained_path={base}",
+        "--policy.thought_curriculum_steps=[0,2]",
+        cwd=tmp_path,
+    )
+    assert "new CR modules" in log
+    assert re.findall(r"active_slots:([0-9.]+)", log) == ["1.000", "2.000"]
+    base_state = load_file(base / "model.safetensors")
+    tuned = load_file(
+        tmp_path / "tuned" / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors"
+    )
+    assert int(base_state["training_step"]) == 3 and int(tuned["training_step"]) == 2
+    assert set(tuned) - set(base_state) == {k for k in tuned if k.startswith("model.thoughts.")} != set()

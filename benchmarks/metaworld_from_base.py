@@ -1,0 +1,148 @@
+"""The grid from the base (issue 28): `pi05_like` and full CR fine-tuned from one pretrained
+base (benchmarks/metaworld_base.py) on the from-scratch grid's demos, for the same steps, on
+paired seeds; resumable, run by hand.
+
+Every cell is (variant, seed, perturbation, strength, eval_seed): fine-tune the variant with stock
+lerobot-train `--policy.pretrained_path=<base>` (the main job's flags, CR's modules new, the rest
+the base's), evaluate it with stock lerobot-eval at `none` and the graded `position_widened`
+strengths on two sets of episode seeds (`EVAL_SEEDS`: most of a seed's paired difference in the
+from-scratch grid was which episodes succeeded; the renderer averages a cell's sets), and append
+one row to FROM_BASE_RESULTS naming the base (path and commit). Then the second tier
+(`SECOND_TIER`), paired against full. `--calibrate-latent` fine-tunes full at each latent size of
+`LATENT_DIMS` (rows to LATENT_CALIBRATION), to fix `LATENT_DIM`.
+
+    MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_from_base.py --base-out outputs/base \\
+        --out outputs/from_base --seeds 1,3,5
+    python benchmarks/metaworld_from_base.py --base-out outputs/base --calibrate-latent --seeds 1
+"""
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "examples"))
+
+from grid_results import EVIDENCE, FROM_BASE_RESULTS, LATENT_CALIBRATION, append, rows
+from metaworld_ablations import SEEDS, VARIANTS, cell_row, final_checkpoint, graded_shifts, train_variant
+from metaworld_base import BASE_SEED, BASE_VARIANT, base_checkpoint
+from metaworld_main import TASKS
+
+# gemma_tiny's D = 64. The paper codes tau in R^2048 with d_z = 128, D/16; here D/16 = 4 ..
+# D/4 = 16 are calibrated (`--calibrate-latent`, two seeds, `none` and the first graded strength).
+LATENT_DIMS = (4, 8, 16)
+LATENT_DIM = 4  # provisional: the paper's D/16, until LATENT_CALIBRATION rows fix it
+SECOND_TIER = ("no_gaussian_latent", "no_self_verification")
+PAIRED_SEEDS = SEEDS[:9]  # at least nine pairs of the evidence pair
+SECOND_TIER_SEEDS = SEEDS[:6]
+# Episode seeds of every cell, each set 20 episodes per task; away from every recording seed
+# (demos 0-2044, held-out 100000+, base 200000+).
+EVAL_SEEDS = (5000, 6000)
+
+
+def variant_flags(variant: str, base: Path, latent_dim: int) -> list[str]:
+    return [*VARIANTS[variant], f"--policy.pretrained_path={base}", f"--policy.latent_dim={latent_dim}"]
+
+
+def run_name(variant: str, latent_dim: int) -> str:
+    """The training run's directory name: a variant with thoughts is named by its latent size."""
+    return variant if variant == "pi05_like" else f"{variant}-dz{latent_dim}"
+
+
+def grid_cells() -> list[tuple[str, int, str, float, int]]:
+    """(variant, seed, perturbation, strength, eval_seed): the evidence pair seed by seed, then
+    the second tier on its seeds."""
+    shifts = [(*shift, e) for shift in graded_shifts() for e in EVAL_SEEDS]
+    pair = [(v, s, *shift) for s in PAIRED_SEEDS for v in EVIDENCE for shift in shifts]
+    second = [(v, s, *shift) for s in SECOND_TIER_SEEDS for v in SECOND_TIER for shift in shifts]
+    return pair + second
+
+
+def run_cell(out, base_out, variant, seed, perturbation, strength, eval_seed, latent_dim, steps, episodes):
+    base = base_checkpoint(base_out, steps_of_base(base_out))
+    name = run_name(variant, latent_dim)
+    checkpoint = train_variant(out, name, seed, steps, variant_flags(variant, base, latent_dim))
+    eval_dir = out / f"{name}-seed{seed}" / f"eval-{perturbation}-{strength:g}-{eval_seed}"
+    row = cell_row(checkpoint, eval_dir, variant, seed, perturbation, strength, episodes, eval_seed)
+    base_commit = (base_out / f"{BASE_VARIANT}-seed{BASE_SEED}" / "train_commit").read_text().strip()
+    return row | {
+        "latent_dim": latent_dim if variant != "pi05_like" else None,
+        "train_steps": steps,
+        "train_flags": VARIANTS[variant],
+        "base": {"path": str(base), "commit": base_commit},
+    }
+
+
+def steps_of_base(base_out: Path) -> int:
+    """The base's training steps: its one final checkpoint (metaworld_base.py)."""
+    checkpoints = base_out / f"{BASE_VARIANT}-seed{BASE_SEED}" / "train" / "checkpoints"
+    steps = (
+        sorted(int(p.name) for p in checkpoints.iterdir() if p.name.isdigit()) if checkpoints.exists() else []
+    )
+    if not steps or not base_checkpoint(base_out, steps[-1]).exists():
+        raise FileNotFoundError(
+            f"no trained base under {base_out}: run benchmarks/metaworld_base.py --out {base_out}"
+        )
+    return steps[-1]
+
+
+def fill(out, base_out, variants, seeds, steps, episodes):
+    done = {
+        (r["variant"], r["seed"], r["perturbation"], r["strength"], r["eval_seed"])
+        for r in rows(FROM_BASE_RESULTS)
+    }
+    for cell in grid_cells():
+        if cell in done or cell[0] not in variants or cell[1] not in seeds:
+            continue
+        row = run_cell(out, base_out, *cell, LATENT_DIM, steps, episodes)
+        append(FROM_BASE_RESULTS, row)
+        print(f"{cell}: {row['overall_success']:.1f}% -> {FROM_BASE_RESULTS}", flush=True)
+
+
+def calibrate_latent(out, base_out, seeds, steps, episodes):
+    """Full CR at each of LATENT_DIMS, at `none` and the first graded strength, the first eval set."""
+    done = {(r["latent_dim"], r["seed"], r["strength"]) for r in rows(LATENT_CALIBRATION)}
+    shifts = graded_shifts()[:2]
+    for seed in seeds:
+        for latent_dim in LATENT_DIMS:
+            for perturbation, strength in shifts:
+                if (latent_dim, seed, strength) in done:
+                    continue
+                row = run_cell(out, base_out, "full", seed, perturbation, strength, EVAL_SEEDS[0], latent_dim,
+                               steps, episodes)  # fmt: skip
+                append(LATENT_CALIBRATION, row)
+                print(
+                    f"d_z={latent_dim} seed {seed} {perturbation} {strength}: {row['overall_success']:.1f}%",
+                    flush=True,
+                )
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--base-out", default="outputs/base", help="metaworld_base.py's --out")
+    parser.add_argument("--out", default="outputs/from_base")
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task and eval seed")
+    parser.add_argument("--expert-episodes", type=int, default=15, help="recorded per task")
+    parser.add_argument("--variants", default=",".join((*EVIDENCE, *SECOND_TIER)))
+    parser.add_argument("--seeds", default=",".join(map(str, PAIRED_SEEDS)))
+    parser.add_argument("--calibrate-latent", action="store_true", help=f"full CR at d_z in {LATENT_DIMS}")
+    args = parser.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from record_metaworld import record
+
+    out, base_out = Path(args.out), Path(args.base_out)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    if not (out / "dataset" / "meta" / "info.json").exists():
+        record(out / "dataset", TASKS.split(","), args.expert_episodes)  # the from-scratch grid's demos
+    if args.calibrate_latent:
+        calibrate_latent(out, base_out, seeds, args.steps, args.episodes)
+    else:
+        fill(out, base_out, args.variants.split(","), seeds, args.steps, args.episodes)
+
+
+if __name__ == "__main__":
+    main()
