@@ -21,8 +21,8 @@ import os
 from pathlib import Path
 
 import torch
-from huggingface_hub import hf_hub_download, save_torch_state_dict
-from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+from huggingface_hub import _CACHED_NO_EXIST, hf_hub_download, save_torch_state_dict, try_to_load_from_cache
+from huggingface_hub.errors import LocalEntryNotFoundError, RemoteEntryNotFoundError
 from lerobot.utils.import_utils import require_package
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
@@ -198,7 +198,11 @@ def load_adapter_checkpoint(policy_class, name_or_path, config, hub_kwargs: dict
 
 
 def checkpoint_file(name_or_path, filename: str, hub_kwargs: dict, required: bool) -> str | None:
-    """Path of `filename` in a local checkpoint directory or a Hub repo; None if absent and optional."""
+    """Path of `filename` in a local checkpoint directory or a Hub repo. None only where the
+    file is optional and known to be absent: the directory lacks it, the Hub answers that the
+    repo has no such file, or (offline) the Hub cache recorded that answer. Any other failure
+    (offline and not cached, a network or permission error) is an error: an optional file that
+    cannot be read must not silently start a fresh teacher."""
     if os.path.isdir(name_or_path):
         path = os.path.join(name_or_path, filename)
         if os.path.isfile(path):
@@ -209,18 +213,26 @@ def checkpoint_file(name_or_path, filename: str, hub_kwargs: dict, required: boo
     try:
         return hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs)
     except Exception as error:
-        repo_lacks_file = isinstance(error, EntryNotFoundError) and not isinstance(
-            error, LocalEntryNotFoundError
-        )
-        if not required:
+        if not required and repo_lacks_file(error, str(name_or_path), filename, hub_kwargs):
             return None
-        if repo_lacks_file:
+        if isinstance(error, RemoteEntryNotFoundError):
             raise
-        raise FileNotFoundError(  # offline, unknown or gated repo
+        raise FileNotFoundError(  # offline, unknown or gated repo, network error
             f"Could not get {filename} of {name_or_path!r} from the Hugging Face Hub ({type(error).__name__}). "
             "Offline, pass a local directory that holds it: --policy.pretrained_path=<dir> "
             "(or --policy.path=<dir> for lerobot-eval)."
         ) from error
+
+
+def repo_lacks_file(error: Exception, repo_id: str, filename: str, hub_kwargs: dict) -> bool:
+    """Whether a failed Hub download means "the repo has no such file": the Hub said so, or
+    offline, its cache holds that answer from an earlier download (`.no_exist`)."""
+    if isinstance(error, RemoteEntryNotFoundError):
+        return True
+    cached = try_to_load_from_cache(
+        repo_id, filename, cache_dir=hub_kwargs.get("cache_dir"), revision=hub_kwargs.get("revision")
+    )
+    return isinstance(error, LocalEntryNotFoundError) and cached is _CACHED_NO_EXIST
 
 
 def load_state_dict_strictly(

@@ -269,7 +269,8 @@ def serve(config: CRPolicyServerConfig) -> None:
         )
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=4),
-        options=[("grpc.max_receive_message_length", MAX_MESSAGE_SIZE)],
+        # so_reuseport off: a port another process holds is an error, not a port two servers share.
+        options=[("grpc.max_receive_message_length", MAX_MESSAGE_SIZE), ("grpc.so_reuseport", 0)],
     )
     services_pb2_grpc.add_AsyncInferenceServicer_to_server(servicer, server)
     server.add_insecure_port(f"{config.host}:{config.port}")

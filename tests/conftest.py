@@ -1,11 +1,15 @@
 import os
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the Hub is unreachable here: fail at once, not after retries
+# Forced, not defaulted: a user's HF_HUB_OFFLINE=0 must not send a test (or the CLIs it starts)
+# to the real Hub with their token. The Hub is unreachable here anyway: fail at once.
+for _offline in ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE", "TRANSFORMERS_OFFLINE"):
+    os.environ[_offline] = "1"
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for the gym envs
 
 import sys
 from pathlib import Path
 
+import huggingface_hub.constants
 import pytest
 import torch
 
@@ -14,9 +18,21 @@ from lerobot_policy_cr.tiny_tokenizer import build_tiny_tokenizer
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
+huggingface_hub.constants.HF_HUB_OFFLINE = True  # in case a plugin imported it before this file
+
+
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+@pytest.fixture(autouse=True)
+def _restore_matmul_precision():
+    """A compiled policy sets torch's process-wide float32 matmul precision (as π0.5 does): give
+    every later test the precision it started with, so exact comparisons stay exact."""
+    precision = torch.get_float32_matmul_precision()
+    yield
+    torch.set_float32_matmul_precision(precision)
 
 
 @pytest.fixture(scope="session")

@@ -1,13 +1,15 @@
 import json
 
+import httpx
 import pytest
 import torch
 from huggingface_hub import save_torch_state_dict
+from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, RemoteEntryNotFoundError
 from safetensors.torch import load_file, save_file
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
 
-from lerobot_policy_cr import CRConfig
+from lerobot_policy_cr import CRConfig, checkpoints
 from lerobot_policy_cr.checkpoints import CR_ONLY_KEYS, load_student_state
 from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy
 from tiny import tiny_batch, tiny_config, train_steps
@@ -204,3 +206,45 @@ def test_saved_config_round_trips_with_portable_names(tmp_path):
     assert (
         CRConfig.from_pretrained(tmp_path).thought_curriculum_steps == policy.config.thought_curriculum_steps
     )
+
+
+def hub_failure(error):
+    def download(**_):
+        raise error
+
+    return download
+
+
+def http_error(cls, status):
+    request = httpx.Request("GET", "https://huggingface.co/org/cr/resolve/main/teacher.safetensors")
+    return cls("hub says no", response=httpx.Response(status, request=request))
+
+
+def test_an_optional_hub_file_is_none_only_when_the_repo_lacks_it(monkeypatch, tmp_path):
+    """A 404 for the file (or, offline, the cache's record of one) means absent; an offline
+    miss, a server or network error is an error, never a silently fresh teacher."""
+    monkeypatch.setattr(
+        checkpoints, "hf_hub_download", hub_failure(http_error(RemoteEntryNotFoundError, 404))
+    )
+    assert checkpoints.checkpoint_file("org/cr", "teacher.safetensors", {}, required=False) is None
+    with pytest.raises(RemoteEntryNotFoundError):
+        checkpoints.checkpoint_file("org/cr", "model.safetensors", {}, required=True)
+    for error in (
+        http_error(HfHubHTTPError, 500),
+        ConnectionError("reset"),
+        LocalEntryNotFoundError("offline"),
+    ):
+        monkeypatch.setattr(checkpoints, "hf_hub_download", hub_failure(error))
+        with pytest.raises(FileNotFoundError, match="local directory"):
+            checkpoints.checkpoint_file("org/cr", "teacher.safetensors", {}, required=False)
+    # Offline, with the cache's record that an earlier download found no such file.
+    snapshot = tmp_path / "models--org--cr"
+    (snapshot / "refs").mkdir(parents=True)
+    (snapshot / "refs" / "main").write_text("abc123")
+    (snapshot / ".no_exist" / "abc123").mkdir(parents=True)
+    (snapshot / ".no_exist" / "abc123" / "teacher.safetensors").touch()
+    monkeypatch.setattr(checkpoints, "hf_hub_download", hub_failure(LocalEntryNotFoundError("offline")))
+    cache = {"cache_dir": str(tmp_path)}
+    assert checkpoints.checkpoint_file("org/cr", "teacher.safetensors", cache, required=False) is None
+    with pytest.raises(FileNotFoundError, match="local directory"):
+        checkpoints.checkpoint_file("org/cr", "adapter_config.json", cache, required=False)

@@ -171,3 +171,31 @@ def test_a_teacher_file_of_other_trained_parameters_is_an_error(tmp_path):
     loaded.train()
     with pytest.raises(KeyError, match="train_expert_only"):
         loaded(tiny_batch(loaded.config))
+
+
+def test_bfloat16_update_over_many_chunks_equals_the_whole_tensor_compensated_sum(monkeypatch):
+    """With CHUNK far below the tensors' sizes every chunk is updated, each exactly as the whole
+    tensor would be: e = w + r, e' = lerp(e, theta, 1 - gamma), w' = bf16(e'), r' = bf16(e' - w')."""
+    from lerobot_policy_cr import ema
+
+    monkeypatch.setattr(ema, "CHUNK", 7)
+    policy = make_policy(dtype="bfloat16")
+    policy.update()
+    move_student(policy, 0.05, seed=1)
+    target, residual, source = (
+        dict(policy.teacher.named_parameters()),
+        policy._ema.residuals,
+        dict(policy.model.named_parameters()),
+    )
+    names = [n for n in residual if target[n].numel() > 3 * ema.CHUNK]
+    assert names
+    expected = {}
+    for n in names:
+        exact = target[n].float() + residual[n].float()
+        exact = exact + (1 - policy.config.ema_decay) * (source[n].float() - exact)
+        w = exact.to(torch.bfloat16)
+        expected[n] = (w, (exact - w.float()).to(torch.bfloat16))
+    policy.update()
+    for n in names:
+        assert torch.equal(target[n], expected[n][0]), n
+        assert torch.equal(residual[n], expected[n][1]), n

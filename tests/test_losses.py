@@ -44,3 +44,11 @@ def test_imq_mmd_near_zero_for_the_prior_and_large_for_shifted_codes():
     assert matched < 0.02
     assert shifted > 20 * matched and shifted > 0.2
     assert collapsed > 1.0
+
+
+def test_reconstruction_loss_hand_value_with_nonzero_thoughts():
+    """Both tau and tau_hat non-zero: ||tau - tau_hat||^2 differs from ||tau + tau_hat||^2."""
+    tau = torch.tensor([[[1.0, 2.0], [3.0, -1.0]]])
+    tau_hat = torch.tensor([[[0.5, 2.0], [1.0, 1.0]]])
+    # squared errors 0.25, 0, 4, 4: mean 8.25 / 4
+    assert reconstruction_loss(tau, tau_hat).item() == pytest.approx(8.25 / 4)

@@ -459,3 +459,25 @@ def test_near_identity_init_starts_the_interface_as_a_projection(width, latent_d
     default = ThoughtInterface(1, width, latent_dim, gaussian_latent=True, near_identity=False)
     varied = default.decode(default.encode(tau))
     assert (varied - varied.mean(0)).pow(2).mean() < 0.05 * tau.var(0).mean()
+
+
+def test_each_rank_draws_its_own_training_noise_from_one_shared_stream(monkeypatch):
+    """The stream (rng_state) advances alike on every rank; each rank's draws are its own, and
+    rank 0's are a single process's."""
+    from lerobot_policy_cr import modeling_cr
+
+    policy = make_policy()
+    start = policy.rng_state.clone()
+
+    def draw(rank):
+        policy.rng_state.copy_(start)
+        monkeypatch.setattr(modeling_cr.dist, "is_initialized", lambda: rank is not None)
+        monkeypatch.setattr(modeling_cr.dist, "get_rank", lambda: rank)
+        return (*policy._draw_training_noise(2, 2, "cpu"), policy.rng_state.clone())
+
+    rank0, rank1, single = draw(0), draw(1), draw(None)
+    assert torch.equal(rank0[3], rank1[3]) and not torch.equal(rank0[3], start)
+    for mine, theirs in zip(rank0[:3], rank1[:3], strict=True):
+        assert not torch.equal(mine, theirs)
+    for mine, alone in zip(rank0, single, strict=True):
+        assert torch.equal(mine, alone)

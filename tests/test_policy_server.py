@@ -61,27 +61,42 @@ def save_checkpoint(directory, adapter: bool):
 @contextlib.contextmanager
 def policy_server(tmp_path, checkpoint, *flags):
     """`python -m lerobot_policy_cr.policy_server` serving `checkpoint` on a free loopback port:
-    yields a stub of LeRobot's AsyncInference service, then the server's log in `logs`."""
-    port = free_port()
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "lerobot_policy_cr.policy_server",
-            f"--policy_path={checkpoint}",
-            f"--port={port}",
-            "--fps=10",
-            *flags,
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        cwd=tmp_path,  # LeRobot's server writes logs/ into its working directory
-    )
+    yields a stub of LeRobot's AsyncInference service, then the server's log in `logs`. The port
+    is free when chosen; should another process take it before the server binds (the server
+    refuses a shared port), it starts again on another."""
+    for _ in range(3):
+        port = free_port()
+        server = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "lerobot_policy_cr.policy_server",
+                f"--policy_path={checkpoint}",
+                "--host=127.0.0.1",  # the address the channel dials (localhost may resolve to ::1 too)
+                f"--port={port}",
+                "--fps=10",
+                *flags,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            cwd=tmp_path,  # LeRobot's server writes logs/ into its working directory
+        )
+        channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+        ready = grpc.channel_ready_future(channel)
+        deadline = time.monotonic() + 120
+        while not ready.done() and server.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        if ready.done():
+            break
+        channel.close()
+        server.kill()
+        output = server.communicate(timeout=30)[0]
+        assert "Failed to bind" in output, output[-3000:]
+    else:
+        pytest.fail(f"no free port for the policy server in 3 tries:\n{output[-3000:]}")
     logs = []
     try:
-        channel = grpc.insecure_channel(f"127.0.0.1:{port}")
-        grpc.channel_ready_future(channel).result(timeout=120)
         yield services_pb2_grpc.AsyncInferenceStub(channel), logs
         channel.close()
     finally:
