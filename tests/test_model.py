@@ -124,13 +124,36 @@ def test_thought_causality():
             del model.thoughts.decode
 
     base, v_base = run()
-    changed, v_changed = run(perturb_second=True)
-    assert torch.equal(base.tau[:, 0], changed.tau[:, 0])  # tau_1 does not see tau_hat_2
+    _, v_changed = run(perturb_second=True)
     assert not torch.allclose(v_base, v_changed)  # the action expert consumes tau_hat_2
     images, img_masks, tokens, masks = inputs
     other = ([images[0] + 0.5, images[1]], img_masks, tokens, masks)
     moved, _ = run(inputs=other)
     assert not torch.allclose(base.tau[:, 0], moved.tau[:, 0], atol=1e-4)  # tau_1 reads the image
+
+
+def test_codes_committed_in_one_pass_are_block_causal():
+    """How the teacher commits the student's codes (`commit_codes`, all slots in one pass): slot
+    1's cached keys and values, in every layer, do not change with slot 2's code; slot 2's do."""
+    model, inputs, _, _ = expert_inputs()
+    codes = torch.randn(2, 2, 128)
+    later = codes.clone()
+    later[:, 1] += 3.0
+
+    def committed(c):
+        with torch.no_grad():
+            context, _ = model.encode_prefix(*inputs)
+            model.commit_codes(context, c)
+        return context
+
+    ours, theirs = committed(codes), committed(later)
+    slot = ours.prefix_length
+    for store in ("keys", "values"):
+        for a, b in zip(getattr(ours.cache, store), getattr(theirs.cache, store), strict=True):
+            a, b = torch.cat(a, dim=-2), torch.cat(b, dim=-2)
+            assert a.shape[-2] == slot + 2
+            assert torch.equal(a[..., : slot + 1, :], b[..., : slot + 1, :]), store
+            assert not torch.allclose(a[..., slot + 1, :], b[..., slot + 1, :]), store
 
 
 @pytest.mark.parametrize("chunk_causal", [True, False])
@@ -422,25 +445,27 @@ def test_training_noise_never_reseeds_a_device_generator(monkeypatch):
     assert reseeded == [] and torch.equal(torch.get_rng_state(), before)
 
 
-@pytest.mark.parametrize("trains_thoughts", [False, True])
-def test_wae_terms_reach_the_thoughts_only_when_asked(trains_thoughts):
-    """L_wae has the same value either way and the same gradient on q_phi and p_psi; by default
-    (evaluated on sg(tau)) none of it reaches tau, i.e. the slot queries and the VLM."""
-    policy = make_policy(num_thought_slots=1, wae_trains_thoughts=trains_thoughts)
-    reference = make_policy(num_thought_slots=1, wae_trains_thoughts=True)
-    grads = []
-    for p in (policy, reference):
-        losses, _ = p.compute_losses(tiny_batch(p.config))
-        (losses["wae_rec"] + losses["mmd"]).mean().backward()
-        grads.append(p.model.thoughts)
-    thoughts, literal = grads
-    for a, b in zip(thoughts.encoder.parameters(), literal.encoder.parameters(), strict=True):
-        assert torch.allclose(a.grad, b.grad, atol=1e-6)
-    vlm_grad = policy.model.vlm.layers[0].mlp.up_proj.weight.grad
-    if trains_thoughts:
-        assert thoughts.slot_queries.grad.abs().sum() > 0 and vlm_grad.abs().sum() > 0
-    else:
-        assert thoughts.slot_queries.grad is None and vlm_grad is None
+def test_wae_terms_reach_the_thoughts_only_when_asked():
+    """L_wae has the same value on sg(tau) (the default) as on tau (`wae_trains_thoughts=true`)
+    and the same gradient on q_phi and p_psi; on sg(tau) none of it reaches tau (the slot queries
+    and the VLM), on tau it does."""
+    stopped = make_policy(num_thought_slots=1, wae_trains_thoughts=False)
+    literal = make_policy(num_thought_slots=1, wae_trains_thoughts=True)
+    values = []
+    for policy in (stopped, literal):
+        losses, _ = policy.compute_losses(tiny_batch(policy.config))
+        wae = losses["wae_rec"] + losses["mmd"]
+        values.append(wae.detach())
+        wae.mean().backward()
+    assert values[0].abs().min() > 0 and torch.allclose(values[0], values[1], atol=1e-6)
+    for module in ("encoder", "decoder"):
+        ours, theirs = (getattr(p.model.thoughts, module).parameters() for p in (stopped, literal))
+        for a, b in zip(ours, theirs, strict=True):
+            assert a.grad.abs().sum() > 0 and torch.allclose(a.grad, b.grad, atol=1e-6), module
+    assert stopped.model.thoughts.slot_queries.grad is None
+    assert stopped.model.vlm.layers[0].mlp.up_proj.weight.grad is None
+    assert literal.model.thoughts.slot_queries.grad.abs().sum() > 0
+    assert literal.model.vlm.layers[0].mlp.up_proj.weight.grad.abs().sum() > 0
 
 
 @pytest.mark.parametrize(("width", "latent_dim"), [(64, 128), (256, 32)])

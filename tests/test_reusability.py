@@ -10,13 +10,35 @@ from lerobot_policy_cr.modeling_cr import CRPolicy
 from lerobot_policy_cr.reusability import flow_matching_error, reusability_losses
 
 
-def test_scores_are_finite_seeded_and_match_the_verification_loss():
+def test_scores_are_finite_seeded_and_differ_by_code_source():
     policy = CRPolicy(tiny_config()).eval()
     batch = tiny_batch(policy.config, batch_size=3)
     scores = reusability_losses(policy, batch, seed=5)
     assert set(scores) == {"student", "shuffled", "zero"} and all(math.isfinite(v) for v in scores.values())
     assert reusability_losses(policy, batch, seed=5) == scores
     assert len(set(scores.values())) == 3  # the teacher reads z: each source gives another error
+
+
+def test_the_teachers_error_from_the_students_own_z_is_l_verify():
+    """The default consumer, the teacher, scores the student's own codes at exactly the L_verify
+    its training pass computes for the same eps and t."""
+    policy = CRPolicy(tiny_config()).eval()
+    batch = tiny_batch(policy.config, batch_size=3)
+    policy._ensure_teacher()
+    with torch.no_grad():  # a teacher that differs from the student, so L_verify differs from L_fm
+        for parameter in policy.teacher.parameters():
+            parameter.add_(0.05 * torch.randn_like(parameter))
+    scores = reusability_losses(policy, batch, seed=5)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(5)
+        actions = policy.prepare_action(batch)
+        noise = policy.model.sample_noise(actions.shape, "cpu")
+        time = policy.model.sample_time(actions.shape[0], "cpu")
+    prior = torch.randn(3 * policy.config.num_thought_slots, policy.config.latent_dim)
+    policy._draw_training_noise = lambda *_: (noise, time, prior)
+    losses, _ = policy.compute_losses(batch)
+    assert scores["student"] == pytest.approx(losses["verify"].mean().item(), rel=1e-5)
+    assert scores["student"] != pytest.approx(losses["fm"].mean().item(), rel=1e-3)  # not the student's
 
 
 def test_shuffling_identical_samples_changes_nothing():
