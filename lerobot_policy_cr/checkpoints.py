@@ -91,7 +91,9 @@ def teacher_state(ema: EMA) -> dict[str, Tensor]:
 # ------------------------------------------------------------------------------------ reading
 def load_teacher(ema: EMA, teacher_file: str, device: str, shared: dict[str, Tensor]) -> None:
     """Put teacher.safetensors into the teacher `ema` updates: its weights and residuals must be
-    exactly those of the parameters that train now. A weight of a parameter the teacher shares
+    exactly those of the parameters that train now, in either precision: a bfloat16 file resumed
+    in float32 loads w + r, the EMA it held; a float32 file resumed in bfloat16 keeps what the
+    rounding drops as the residual. A weight of a parameter the teacher shares
     with the student (`shared`: frozen, e.g. the language-model heads, which files written before
     they were frozen still hold) is accepted only where it equals the student's."""
     state = load_file(teacher_file, device=device)
@@ -110,9 +112,19 @@ def load_teacher(ema: EMA, teacher_file: str, device: str, shared: dict[str, Ten
             f"{sorted(set(weights) - set(trained))[:10]}): resume with the run's own "
             "freeze_vision_encoder / train_expert_only / PEFT settings"
         )
+    if unknown := sorted(set(residuals) - set(trained)):
+        raise KeyError(
+            f"{teacher_file} holds EMA residuals of parameters that do not train now: {unknown[:10]}"
+        )
+    kept = set(ema.state_dict())
     with torch.no_grad():
         for name, target in trained.items():
-            target.copy_(weights[name])
+            if name in residuals and name not in kept:  # bf16 file, float32 run: the EMA is w + r
+                target.copy_(weights[name].float() + residuals.pop(name).float())
+            else:
+                target.copy_(weights[name])
+            if name in kept and name not in residuals:  # float32 file, bf16 run: keep what rounds away
+                residuals[name] = (weights[name].float() - target.float()).to(torch.bfloat16)
     ema.load_state_dict(residuals)
 
 

@@ -199,3 +199,32 @@ def test_bfloat16_update_over_many_chunks_equals_the_whole_tensor_compensated_su
     for n in names:
         assert torch.equal(target[n], expected[n][0]), n
         assert torch.equal(residual[n], expected[n][1]), n
+
+
+@pytest.mark.parametrize(("saved", "resumed"), [("bfloat16", "float32"), ("float32", "bfloat16")])
+def test_a_teacher_resumed_in_the_other_precision_keeps_its_ema(tmp_path, saved, resumed):
+    """bf16 -> float32: the teacher loads w + r, the EMA the file held (not w alone).
+    float32 -> bf16: the teacher loads bf16(w) with the rounding kept as the residual, so w + r
+    is the float32 EMA to bf16 precision."""
+    policy = make_policy(dtype=saved)
+    train_steps(policy, torch.optim.SGD(policy.get_optim_params(), lr=0.05), 3)
+    policy.save_pretrained(tmp_path)
+    file = load_file(tmp_path / "teacher.safetensors")
+    config = CRPolicy.from_pretrained(tmp_path).config
+    config.dtype = resumed
+    loaded = CRPolicy.from_pretrained(tmp_path, config=config)
+    loaded.train()
+    loaded._ensure_teacher()
+    teacher = trained_teacher_params(loaded)
+    bf16 = [n for n in teacher if f"{EMA_RESIDUAL}{n}" in file or n in loaded._ema.residuals]
+    assert bf16
+    for name in bf16:
+        if saved == "bfloat16":
+            expected = file[name].float() + file[f"{EMA_RESIDUAL}{name}"].float()
+            assert teacher[name].dtype == torch.float32 and torch.equal(teacher[name], expected), name
+        else:
+            residual = loaded._ema.residuals[name]
+            assert teacher[name].dtype == torch.bfloat16 and residual.abs().sum() > 0, name
+            error = (teacher[name].float() + residual.float() - file[name]).abs()
+            assert (error <= bf16_ulp(file[name]) * 2**-7).all(), name
+    train_steps(loaded, torch.optim.SGD(loaded.get_optim_params(), lr=0.05), 1)  # and it trains on
