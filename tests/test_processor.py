@@ -178,3 +178,29 @@ def test_quantiles_of_dims_constant_within_episodes_are_repaired(tokenizer_dir):
     batch = raw_batch()
     batch["action"] = torch.tensor([0.0, 0.5, 0.0]).expand(2, 16, 3).clone()
     assert torch.allclose(preprocessor(batch)["action"][0, 0], torch.tensor([0.0, 1.0, -1.0]))
+
+
+def test_relative_actions_train_on_offsets_from_the_state_and_act_in_absolute(tokenizer_dir):
+    """`use_relative_actions=true` end to end: the policy trains on a - s (normalised), and what
+    it predicts comes back as absolute actions, s + the prediction; the gripper-like excluded
+    joint stays absolute both ways."""
+    config = tiny_config(
+        tokenizer_name=str(tokenizer_dir), use_relative_actions=True, relative_exclude_joints=["gripper"]
+    )
+    config.action_feature_names = ["x", "y", "gripper"]
+    preprocessor, postprocessor = make_cr_pre_post_processors(config, stats())
+    batch = raw_batch()
+    state, action = batch["observation.state"].clone(), batch["action"].clone()
+    processed = preprocessor(batch)
+    offsets = action.clone()
+    offsets[..., :2] -= state[:, None, :2]
+    normalise = lambda x: (x + 1) / 4 * 2 - 1  # q01 = -1, q99 = 3  # noqa: E731
+    assert torch.allclose(processed["action"], normalise(offsets), atol=1e-6)
+    policy = CRPolicy(config)
+    loss, _ = policy(processed)
+    assert torch.isfinite(loss)
+    predicted = policy.predict_action_chunk(processed)
+    absolute = postprocessor(predicted)
+    expected = (predicted + 1) / 2 * 4 - 1
+    expected[..., :2] += state[:, None, :2]
+    assert torch.allclose(absolute, expected, atol=1e-5)
