@@ -257,9 +257,9 @@ class CRPolicyServer(PolicyServer):
         )
 
 
-@draccus.wrap()
-def serve(config: CRPolicyServerConfig) -> None:
-    """LeRobot's `serve`, with `CRPolicyServer` and the message size LeRobot's client sends."""
+def make_server(config: CRPolicyServerConfig) -> grpc.Server:
+    """LeRobot's server set-up with `CRPolicyServer` and the message size LeRobot's client sends,
+    bound to config.host:config.port (not yet started)."""
     register_cr()
     servicer = CRPolicyServer(config)
     if not is_loopback(config.host):
@@ -277,6 +277,13 @@ def serve(config: CRPolicyServerConfig) -> None:
     servicer.logger.info(
         f"CR PolicyServer serving {config.policy_path} on {config.device} at {config.host}:{config.port}"
     )
+    return server
+
+
+@draccus.wrap()
+def serve(config: CRPolicyServerConfig) -> None:
+    """`python -m lerobot_policy_cr.policy_server`: serve until stopped."""
+    server = make_server(config)
     server.start()
     server.wait_for_termination()
 

@@ -14,15 +14,22 @@ import grpc
 import numpy as np
 import pytest
 import torch
-from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
+from lerobot.async_inference.helpers import (
+    RemotePolicyConfig,
+    TimedObservation,
+    raw_observation_to_observation,
+)
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.transport import services_pb2, services_pb2_grpc
 from lerobot.transport.utils import send_bytes_in_chunks
 from lerobot.utils.feature_utils import hw_to_dataset_features
 from tiny import tiny_config
 
+from lerobot.policies.factory import make_pre_post_processors
+
 from lerobot_policy_cr import make_cr_pre_post_processors
 from lerobot_policy_cr.modeling_cr import CRPolicy
+from lerobot_policy_cr.policy_server import CRPolicyServerConfig, make_server
 
 pytestmark = pytest.mark.slow
 ROBOT_FEATURES = {"shoulder.pos": float, "elbow.pos": float, "front": (48, 64, 3)}
@@ -34,8 +41,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def save_checkpoint(directory, adapter: bool):
-    """A CR checkpoint with its processors; with `adapter`, a LoRA run's checkpoint on a base."""
+def save_checkpoint(directory, adapter: bool, low: float = -1.0, high: float = 1.0):
+    """A CR checkpoint with its processors (state and action quantiles q01 = low, q99 = high);
+    with `adapter`, a LoRA run's checkpoint on a base."""
     settings = {
         "input_features": {
             "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
@@ -53,7 +61,10 @@ def save_checkpoint(directory, adapter: bool):
         config = tiny_config(**settings, pretrained_path=str(base))
         policy = CRPolicy.from_pretrained(base, config=config).wrap_with_peft(peft_cli_overrides={"r": 4})
     policy.save_pretrained(directory)
-    stats = {k: {"q01": -torch.ones(2), "q99": torch.ones(2)} for k in ("observation.state", "action")}
+    stats = {
+        k: {"q01": torch.full((2,), low), "q99": torch.full((2,), high)}
+        for k in ("observation.state", "action")
+    }
     for pipeline in make_cr_pre_post_processors(config, stats):
         pipeline.save_pretrained(directory)
 
@@ -117,16 +128,16 @@ def instructions(checkpoint, **overrides) -> services_pb2.PolicySetup:
     return services_pb2.PolicySetup(data=pickle.dumps(RemotePolicyConfig(**fields | overrides)))
 
 
-def observation_chunks(front=None):
-    """What LeRobot's robot client streams for one observation (`RobotClient.send_observation`)."""
+def robot_observation(front=None) -> dict:
+    """A raw observation as LeRobot's robot client reads it from the robot."""
     if front is None:
         front = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
-    observation = {
-        "shoulder.pos": 0.1,
-        "elbow.pos": -0.3,
-        "front": front,
-        "task": "move the dot to the left goal",
-    }
+    return {"shoulder.pos": 0.1, "elbow.pos": -0.3, "front": front, "task": "move the dot to the left goal"}
+
+
+def observation_chunks(front=None):
+    """What LeRobot's robot client streams for one observation (`RobotClient.send_observation`)."""
+    observation = robot_observation(front)
     timed = TimedObservation(timestamp=time.time(), timestep=0, observation=observation, must_go=True)
     return send_bytes_in_chunks(pickle.dumps(timed), services_pb2.Observation, silent=True)
 
@@ -156,6 +167,40 @@ def test_policy_server_serves_cr_action_chunks_over_grpc(tmp_path, adapter):
     with policy_server(tmp_path, checkpoint) as (stub, logs):
         assert_serves_a_chunk(stub, checkpoint)
     assert "not supported" not in logs[0]
+
+
+def test_a_served_chunk_is_the_checkpoints_own_pipeline_run_in_process(tmp_path, monkeypatch):
+    """For the same observation and noise, the chunk served over gRPC equals the checkpoint's
+    preprocessor -> predict_action_chunk -> postprocessor in process (the server in this process,
+    so one seed fixes the noise of both). Non-trivial stats: a wrong normalisation shows."""
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint, adapter=False, low=-2.0, high=5.0)
+    monkeypatch.chdir(tmp_path)  # LeRobot's server writes logs/ into its working directory
+    config = CRPolicyServerConfig(policy_path=str(checkpoint), host="127.0.0.1", port=free_port(), fps=10)
+    server = make_server(config)
+    server.start()
+    try:
+        channel = grpc.insecure_channel(f"127.0.0.1:{config.port}")
+        grpc.channel_ready_future(channel).result(timeout=60)
+        stub = services_pb2_grpc.AsyncInferenceStub(channel)
+        stub.Ready(services_pb2.Empty())
+        stub.SendPolicyInstructions(instructions(checkpoint))
+        stub.SendObservations(observation_chunks())
+        torch.manual_seed(11)
+        served = torch.stack([a.get_action() for a in served_actions(stub)])
+        channel.close()
+    finally:
+        server.stop(grace=None)
+    policy = CRPolicy.from_pretrained(checkpoint).eval()
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    features = hw_to_dataset_features(ROBOT_FEATURES, "observation", use_video=False)
+    observation = raw_observation_to_observation(robot_observation(), features, policy.config.image_features)
+    torch.manual_seed(11)
+    chunk = policy.predict_action_chunk(preprocessor(observation))[:, :8]
+    expected = torch.stack([postprocessor(chunk[:, i]) for i in range(8)], dim=1).squeeze(0)
+    assert served.shape == expected.shape == (8, 2)
+    assert torch.allclose(served, expected, atol=1e-6)
+    assert not torch.allclose(expected, chunk.squeeze(0), atol=1e-2)  # the stats do act
 
 
 class RunsShell:
