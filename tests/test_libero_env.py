@@ -9,6 +9,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 pytest.importorskip("libero.libero", reason="needs the libero extra in its own venv: run `make test-libero`")
@@ -54,6 +55,28 @@ def test_suites_that_keep_the_language_send_the_registry_instruction(suite):
     assert (
         sent_instruction(suite, 0) == task.language == "pick up the alphabet soup and place it in the basket"
     )
+
+
+@pytest.mark.parametrize("init_states", [True, False])
+def test_resets_start_from_the_suites_initial_states_in_order(init_states):
+    """With init_states, reset k starts from the suite's initial state k (this package's .npz,
+    which `set_up` hands to LeRobot's env); without, from LIBERO's own placement, none of them."""
+    suite = "libero_object"
+    config = make_env_config(
+        "cr_libero", task=suite, task_ids=[0], observation_height=32, observation_width=32,
+        init_states=init_states,
+    )  # fmt: skip
+    env = make_env(config, n_envs=1)[suite][0]
+    libero_env = env.envs[0]
+    libero_env.num_steps_wait = 0  # the state as set, before LeRobot's settling steps
+    states = benchmark.get_benchmark_dict()[suite]().get_task_init_states(0)
+    for k in range(2):
+        env.reset(seed=k)
+        sim = libero_env._env.sim
+        qpos = sim.get_state().flatten()[1 : 1 + sim.model.nq]
+        matches = [np.allclose(qpos, state[1 : 1 + sim.model.nq], atol=1e-9) for state in states]
+        assert matches == [i == k for i in range(len(states))] if init_states else not any(matches)
+    env.close()
 
 
 def test_perturbed_suites_keep_the_step_limit_of_the_suite_they_perturb():
