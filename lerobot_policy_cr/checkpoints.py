@@ -91,9 +91,8 @@ def teacher_state(ema: EMA) -> dict[str, Tensor]:
 # ------------------------------------------------------------------------------------ reading
 def load_teacher(ema: EMA, teacher_file: str, device: str, shared: dict[str, Tensor]) -> None:
     """Put teacher.safetensors into the teacher `ema` updates: its weights and residuals must be
-    exactly those of the parameters that train now, in either precision: a bfloat16 file resumed
-    in float32 loads w + r, the EMA it held; a float32 file resumed in bfloat16 keeps what the
-    rounding drops as the residual. A weight of a parameter the teacher shares
+    exactly those of the parameters that train now, in either precision (`EMA.load`). A weight of
+    a parameter the teacher shares
     with the student (`shared`: frozen, e.g. the language-model heads, which files written before
     they were frozen still hold) is accepted only where it equals the student's."""
     state = load_file(teacher_file, device=device)
@@ -116,16 +115,7 @@ def load_teacher(ema: EMA, teacher_file: str, device: str, shared: dict[str, Ten
         raise KeyError(
             f"{teacher_file} holds EMA residuals of parameters that do not train now: {unknown[:10]}"
         )
-    kept = set(ema.state_dict())
-    with torch.no_grad():
-        for name, target in trained.items():
-            if name in residuals and name not in kept:  # bf16 file, float32 run: the EMA is w + r
-                target.copy_(weights[name].float() + residuals.pop(name).float())
-            else:
-                target.copy_(weights[name])
-            if name in kept and name not in residuals:  # float32 file, bf16 run: keep what rounds away
-                residuals[name] = (weights[name].float() - target.float()).to(torch.bfloat16)
-    ema.load_state_dict(residuals)
+    ema.load(weights, residuals)
 
 
 def load_policy(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwargs: dict):

@@ -80,15 +80,24 @@ class EMA:
         return {name: target for name, (target, _) in self.pairs.items()}
 
     def state_dict(self) -> dict[str, Tensor]:
+        """The bfloat16 residuals by name (saved beside `trained_state`)."""
         return dict(self.residuals)
 
-    def load_state_dict(self, state: dict[str, Tensor]) -> None:
-        if set(state) != set(self.residuals):
-            raise KeyError(
-                "The checkpoint's EMA residuals do not match the bfloat16 parameters that train: "
-                f"missing {sorted(set(self.residuals) - set(state))[:10]}, unexpected "
-                f"{sorted(set(state) - set(self.residuals))[:10]}"
-            )
-        with torch.no_grad():
-            for name, residual in self.residuals.items():
-                residual.copy_(state[name])
+    @torch.no_grad()
+    def load(self, weights: dict[str, Tensor], residuals: dict[str, Tensor]) -> None:
+        """Set the teacher's trained weights and residuals from a saved `trained_state` and
+        `state_dict`, saved in either precision: the EMA e = w + r carries over. In the precision
+        it was saved in, w and r load as saved (a resume continues exactly); a bfloat16 save in
+        float32 loads w = e; a float32 save in bfloat16 loads w = bf16(e), r = bf16(e - w)."""
+        for name, (target, _) in self.pairs.items():
+            residual = residuals.get(name)
+            if residual is None and weights[name].dtype == torch.bfloat16:
+                raise KeyError(f"{name}: a bfloat16 teacher weight saved without its EMA residual")
+            if name in self.residuals and residual is not None:
+                target.copy_(weights[name])
+                self.residuals[name].copy_(residual)
+                continue
+            exact = weights[name].float() if residual is None else weights[name].float() + residual.float()
+            target.copy_(exact)
+            if name in self.residuals:
+                self.residuals[name].copy_(exact.sub_(target.float()))

@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 
 from lerobot_policy_cr.checkpoints import EMA_RESIDUAL
 from lerobot_policy_cr.modeling_cr import CRPolicy
@@ -228,3 +228,16 @@ def test_a_teacher_resumed_in_the_other_precision_keeps_its_ema(tmp_path, saved,
             error = (teacher[name].float() + residual.float() - file[name]).abs()
             assert (error <= bf16_ulp(file[name]) * 2**-7).all(), name
     train_steps(loaded, torch.optim.SGD(loaded.get_optim_params(), lr=0.05), 1)  # and it trains on
+
+
+def test_a_bfloat16_teacher_file_missing_a_residual_is_an_error(tmp_path):
+    policy = make_policy(dtype="bfloat16")
+    train_steps(policy, torch.optim.SGD(policy.get_optim_params(), lr=0.05), 1)
+    policy.save_pretrained(tmp_path)
+    saved = load_file(tmp_path / "teacher.safetensors")
+    dropped = next(k for k in saved if k.startswith(EMA_RESIDUAL))
+    save_file({k: v for k, v in saved.items() if k != dropped}, tmp_path / "teacher.safetensors")
+    loaded = CRPolicy.from_pretrained(tmp_path)
+    loaded.train()
+    with pytest.raises(KeyError, match="without its EMA residual"):
+        loaded(tiny_batch(loaded.config))
