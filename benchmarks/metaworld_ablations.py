@@ -146,14 +146,20 @@ def train_variant(
 
 
 def evaluate(
-    checkpoint: Path, eval_dir: Path, perturbation: str, strength: float, episodes: int, eval_seed: int
+    checkpoint: Path,
+    eval_dir: Path,
+    perturbation: str,
+    strength: float,
+    episodes: int,
+    eval_seed: int,
+    tasks: tuple[str, ...] = tuple(TASKS.split(",")),
 ) -> dict:
-    """One stock lerobot-eval over the three tasks (episode seeds from `eval_seed`, the same for
-    every cell of a grid); the row's success fields, each episode's success included (cells pair
-    episode by episode)."""
+    """One stock lerobot-eval over `tasks` (the grid's three; episode seeds from `eval_seed`, the
+    same for every cell of a grid); the row's success fields, each episode's success included
+    (cells pair episode by episode)."""
     shutil.rmtree(eval_dir, ignore_errors=True)
     start = time.time()
-    flags = eval_flags(checkpoint, eval_dir, TASKS, perturbation, episodes, episodes, eval_seed)
+    flags = eval_flags(checkpoint, eval_dir, ",".join(tasks), perturbation, episodes, episodes, eval_seed)
     lerobot("lerobot-eval", *flags, *([f"--env.strength={strength}"] if perturbation in GRADED else []))
     info = json.loads((eval_dir / "eval_info.json").read_text())
     return {

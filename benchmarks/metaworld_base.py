@@ -23,7 +23,6 @@ seed (1000 + episode) and the grid's own recordings.
 """
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -32,8 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))
 
 from grid_results import BASE_RESULTS, append, git_commit, rows
-from metaworld_ablations import VARIANTS, final_checkpoint, train_variant
-from metaworld_main import TASKS, eval_flags, lerobot
+from metaworld_ablations import EVAL_SEED, VARIANTS, evaluate, final_checkpoint, train_variant
+from metaworld_main import TASKS
 
 BASE_TASKS = (
     "reach-v3", "push-v3", "door-open-v3", "door-close-v3", "button-press-topdown-v3", "handle-press-v3",
@@ -42,12 +41,25 @@ BASE_TASKS = (
 )  # fmt: skip
 BASE_VARIANT = "pi05_like"
 BASE_SEED = 1
+BASE_STEPS = 6000
 RECORD_SEED = 200_000
 
 
-def base_checkpoint(out: Path, steps: int) -> Path:
+def base_checkpoint(out: Path, steps: int = BASE_STEPS) -> Path:
     """The base's final checkpoint, what `--policy.pretrained_path` names."""
     return final_checkpoint(out, BASE_VARIANT, BASE_SEED, steps)
+
+
+def trained_base(out: Path, steps: int = BASE_STEPS) -> tuple[Path, dict]:
+    """The trained base's checkpoint and what a row says of it: its path inside `out` (this
+    script's --out) and the commit it was trained at."""
+    checkpoint = base_checkpoint(out, steps)
+    if not checkpoint.exists():
+        raise FileNotFoundError(
+            f"no base trained for {steps} steps under {out}: run benchmarks/metaworld_base.py --out {out}"
+        )
+    commit = (out / f"{BASE_VARIANT}-seed{BASE_SEED}" / "train_commit").read_text().strip()
+    return checkpoint, {"path": str(checkpoint.relative_to(out)), "commit": commit}
 
 
 def train_base(out: Path, steps: int, expert_episodes: int) -> Path:
@@ -61,27 +73,26 @@ def train_base(out: Path, steps: int, expert_episodes: int) -> Path:
 
 
 def evaluate_base(out: Path, steps: int, episodes: int) -> None:
-    """One BASE_RESULTS row per own task (lerobot-eval, episode seeds from 1000), once."""
-    checkpoint = base_checkpoint(out, steps)
+    """One BASE_RESULTS row per own task, each from its own lerobot-eval (episode seeds from
+    EVAL_SEED; one run over all twelve would draw each task's flow noise after the tasks before
+    it), once per task, training length and episode count."""
     done = {(r["task"], r["train_steps"], r["episodes"]) for r in rows(BASE_RESULTS)}
-    commit = (out / f"{BASE_VARIANT}-seed{BASE_SEED}" / "train_commit").read_text().strip()
+    checkpoint, base = trained_base(out, steps)
     for task in BASE_TASKS:
         if (task, steps, episodes) in done:
             continue
-        eval_dir = out / "base-eval" / f"{task}-{steps}"
-        if not (eval_dir / "eval_info.json").exists():
-            lerobot("lerobot-eval", *eval_flags(checkpoint, eval_dir, task, "none", episodes, episodes))
-        info = json.loads((eval_dir / "eval_info.json").read_text())
-        append(BASE_RESULTS, {"task": task, "success": info["overall"]["pc_success"], "episodes": episodes,
-                              "train_steps": steps, "train_flags": VARIANTS[BASE_VARIANT],
-                              "base": str(checkpoint), "train_commit": commit, "commit": git_commit()})  # fmt: skip
-        print(f"base {task}: {info['overall']['pc_success']:.0f}%", flush=True)
+        success = evaluate(checkpoint, out / "base-eval" / f"{task}-{steps}", "none", 0.0, episodes, EVAL_SEED,
+                           (task,))["success"][task]  # fmt: skip
+        append(BASE_RESULTS, {"task": task, "success": success, "episodes": episodes, "train_steps": steps,
+                              "train_flags": VARIANTS[BASE_VARIANT], "base": base["path"],
+                              "train_commit": base["commit"], "commit": git_commit()})  # fmt: skip
+        print(f"base {task}: {success:.0f}%", flush=True)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="outputs/base")
-    parser.add_argument("--steps", type=int, default=6000)
+    parser.add_argument("--steps", type=int, default=BASE_STEPS)
     parser.add_argument("--expert-episodes", type=int, default=20, help="recorded per task")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task")
     args = parser.parse_args()

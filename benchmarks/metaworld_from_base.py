@@ -25,8 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))
 
 from grid_results import EVIDENCE, FROM_BASE_RESULTS, LATENT_CALIBRATION, append, rows
-from metaworld_ablations import SEEDS, VARIANTS, cell_row, final_checkpoint, graded_shifts, train_variant
-from metaworld_base import BASE_SEED, BASE_VARIANT, base_checkpoint
+from metaworld_ablations import SEEDS, VARIANTS, cell_row, graded_shifts, train_variant
+from metaworld_base import trained_base
 from metaworld_main import TASKS
 
 # gemma_tiny's D = 64. The paper codes tau in R^2048 with d_z = 128, D/16; here D/16 = 4 ..
@@ -59,35 +59,23 @@ def grid_cells() -> list[tuple[str, int, str, float, int]]:
     return pair + second
 
 
-def run_cell(out, base_out, variant, seed, perturbation, strength, eval_seed, latent_dim, steps, episodes):
-    base = base_checkpoint(base_out, steps_of_base(base_out))
+def run_cell(out, base, variant, seed, perturbation, strength, eval_seed, latent_dim, steps, episodes):
+    """Fine-tune `variant` from `base` (trained_base: its checkpoint and its row fields) and
+    evaluate it at one cell."""
+    checkpoint, base_fields = base
     name = run_name(variant, latent_dim)
-    checkpoint = train_variant(out, name, seed, steps, variant_flags(variant, base, latent_dim))
+    trained = train_variant(out, name, seed, steps, variant_flags(variant, checkpoint, latent_dim))
     eval_dir = out / f"{name}-seed{seed}" / f"eval-{perturbation}-{strength:g}-{eval_seed}"
-    row = cell_row(checkpoint, eval_dir, variant, seed, perturbation, strength, episodes, eval_seed)
-    base_commit = (base_out / f"{BASE_VARIANT}-seed{BASE_SEED}" / "train_commit").read_text().strip()
+    row = cell_row(trained, eval_dir, variant, seed, perturbation, strength, episodes, eval_seed)
     return row | {
         "latent_dim": latent_dim if variant != "pi05_like" else None,
         "train_steps": steps,
         "train_flags": VARIANTS[variant],
-        "base": {"path": str(base), "commit": base_commit},
+        "base": base_fields,
     }
 
 
-def steps_of_base(base_out: Path) -> int:
-    """The base's training steps: its one final checkpoint (metaworld_base.py)."""
-    checkpoints = base_out / f"{BASE_VARIANT}-seed{BASE_SEED}" / "train" / "checkpoints"
-    steps = (
-        sorted(int(p.name) for p in checkpoints.iterdir() if p.name.isdigit()) if checkpoints.exists() else []
-    )
-    if not steps or not base_checkpoint(base_out, steps[-1]).exists():
-        raise FileNotFoundError(
-            f"no trained base under {base_out}: run benchmarks/metaworld_base.py --out {base_out}"
-        )
-    return steps[-1]
-
-
-def fill(out, base_out, variants, seeds, steps, episodes):
+def fill(out, base, variants, seeds, steps, episodes):
     done = {
         (r["variant"], r["seed"], r["perturbation"], r["strength"], r["eval_seed"])
         for r in rows(FROM_BASE_RESULTS)
@@ -95,12 +83,12 @@ def fill(out, base_out, variants, seeds, steps, episodes):
     for cell in grid_cells():
         if cell in done or cell[0] not in variants or cell[1] not in seeds:
             continue
-        row = run_cell(out, base_out, *cell, LATENT_DIM, steps, episodes)
+        row = run_cell(out, base, *cell, LATENT_DIM, steps, episodes)
         append(FROM_BASE_RESULTS, row)
         print(f"{cell}: {row['overall_success']:.1f}% -> {FROM_BASE_RESULTS}", flush=True)
 
 
-def calibrate_latent(out, base_out, seeds, steps, episodes):
+def calibrate_latent(out, base, seeds, steps, episodes):
     """Full CR at each of LATENT_DIMS, at `none` and the first graded strength, the first eval set."""
     done = {(r["latent_dim"], r["seed"], r["strength"]) for r in rows(LATENT_CALIBRATION)}
     shifts = graded_shifts()[:2]
@@ -109,7 +97,7 @@ def calibrate_latent(out, base_out, seeds, steps, episodes):
             for perturbation, strength in shifts:
                 if (latent_dim, seed, strength) in done:
                     continue
-                row = run_cell(out, base_out, "full", seed, perturbation, strength, EVAL_SEEDS[0], latent_dim,
+                row = run_cell(out, base, "full", seed, perturbation, strength, EVAL_SEEDS[0], latent_dim,
                                steps, episodes)  # fmt: skip
                 append(LATENT_CALIBRATION, row)
                 print(
@@ -134,14 +122,14 @@ def main():
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from record_metaworld import record
 
-    out, base_out = Path(args.out), Path(args.base_out)
+    out, base = Path(args.out), trained_base(Path(args.base_out))
     seeds = [int(s) for s in args.seeds.split(",")]
     if not (out / "dataset" / "meta" / "info.json").exists():
         record(out / "dataset", TASKS.split(","), args.expert_episodes)  # the from-scratch grid's demos
     if args.calibrate_latent:
-        calibrate_latent(out, base_out, seeds, args.steps, args.episodes)
+        calibrate_latent(out, base, seeds, args.steps, args.episodes)
     else:
-        fill(out, base_out, args.variants.split(","), seeds, args.steps, args.episodes)
+        fill(out, base, args.variants.split(","), seeds, args.steps, args.episodes)
 
 
 if __name__ == "__main__":
