@@ -31,8 +31,12 @@ from metaworld_main import TASKS
 
 # gemma_tiny's D = 64. The paper codes tau in R^2048 with d_z = 128, D/16; here D/16 = 4 ..
 # D/4 = 16 are calibrated (`--calibrate-latent`, two seeds, `none` and the first graded strength).
+# Calibrated on seeds 1-2 (LATENT_CALIBRATION, 60 episodes per cell, episode seeds from 5000):
+# d_z = 4 / 8 / 16 gave 87.5 / 83.3 / 87.5 % at none and 80.0 / 81.7 / 79.2 % at s = 0.2, all
+# within 4.2 points of each other against 95 % intervals of ±10-32: no size is better, so the
+# paper's ratio D/16 is kept, the one that compresses tau most.
 LATENT_DIMS = (4, 8, 16)
-LATENT_DIM = 4  # provisional: the paper's D/16, until LATENT_CALIBRATION rows fix it
+LATENT_DIM = 4
 SECOND_TIER = ("no_gaussian_latent", "no_self_verification")
 PAIRED_SEEDS = SEEDS[:9]  # at least nine pairs of the evidence pair
 SECOND_TIER_SEEDS = SEEDS[:6]
