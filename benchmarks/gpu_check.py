@@ -15,7 +15,8 @@ what it measured:
    fine-tune step, the teacher's value w + r (weight plus residual) of every trained tensor
    against e + (1 - gamma)(theta - e) computed in float32 from the step's own e and theta.
 3. `inference`: the median latency of `select_action` computing a chunk (batch 1, 10 Euler
-   steps), CR / π0.5, eager and compiled (`compile_model=true`, `--compile-mode`; the first call
+   steps; `chunks_per_call` checks that each timed call computed exactly one),
+   CR / π0.5, eager and compiled (`compile_model=true`, `--compile-mode`; the first call
    compiles and is not timed).
 """
 
@@ -113,12 +114,16 @@ def training_peak(model: str, size: str, recipe: str, batch: int, device: str) -
     return {"peak_bytes": peak, "estimate_bytes": estimate(size, recipe, batch, model)}, teacher
 
 
-def latency(model: str, size: str, device: str, compile_mode: str | None, repeats: int) -> float:
-    """Median seconds of one select_action computing a chunk, eager or compiled."""
+def latency(model: str, size: str, device: str, compile_mode: str | None, repeats: int) -> tuple[float, float]:
+    """Median seconds of one select_action computing a chunk, eager or compiled, and the chunks
+    sampled per call (1 when each timed call computed exactly one chunk, none from a queue)."""
     compiled = {} if compile_mode is None else {"compile_model": True, "compile_mode": compile_mode}
     free(device)
     runner, module, config = build(model, size, INFERENCE, device, **compiled)
     _, call = inference_call(model, runner, config)
+    owner, name = (runner, "sample_actions") if model == "pi05" else (module, "_sample_actions")
+    sample, sampled = getattr(owner, name), []  # counted around the (compiled) sampler
+    setattr(owner, name, lambda *args, **kwargs: sampled.append(1) or sample(*args, **kwargs))
     times = []
     for _ in range(repeats + 1):  # the first call compiles (and warms up): not timed
         if model == "cr":
@@ -128,7 +133,7 @@ def latency(model: str, size: str, device: str, compile_mode: str | None, repeat
         call()
         _sync(device)
         times.append(time.perf_counter() - start)
-    return statistics.median(times[1:])
+    return statistics.median(times[1:]), len(sampled) / len(times)
 
 
 def main():
@@ -164,8 +169,10 @@ def main():
     modes = [None] + ([] if args.compile_mode == "none" else [args.compile_mode])
     for mode in modes:
         label = "eager" if mode is None else f"compiled ({mode})"
-        seconds = {model: latency(model, args.size, args.device, mode, args.repeats) for model in MODELS}
-        report["inference"][label] = seconds | {"cr/pi05": seconds["cr"] / seconds["pi05"]}
+        measured = {model: latency(model, args.size, args.device, mode, args.repeats) for model in MODELS}
+        seconds = {model: s for model, (s, _) in measured.items()}
+        chunks = {model: n for model, (_, n) in measured.items()}
+        report["inference"][label] = seconds | {"cr/pi05": seconds["cr"] / seconds["pi05"], "chunks_per_call": chunks}
         record(output, report)
         print(f"inference {label}: " + ", ".join(f"{m} {1e3 * s:.1f} ms" for m, s in seconds.items())
               + f", CR / π0.5 {seconds['cr'] / seconds['pi05']:.3f}", flush=True)  # fmt: skip

@@ -30,9 +30,17 @@ def rank_loss_and_grad(rank: int, world: int, init_file: str, out_dir: str) -> N
 def test_global_mmd_over_two_ranks_equals_the_mmd_of_the_concatenated_batch(tmp_path):
     """Every rank gets the MMD of the global batch; each rank's codes get world_size times their
     share of its gradient, which DDP's averaging of parameter gradients turns into the global
-    gradient."""
+    gradient. Rank 0 runs in this process (so that a coverage or mutation tool sees the gather
+    run), rank 1 in a spawned one."""
     world = len(SPLIT)
-    mp.spawn(rank_loss_and_grad, args=(world, str(tmp_path / "init"), str(tmp_path)), nprocs=world)
+    args = (world, str(tmp_path / "init"), str(tmp_path))
+    other = mp.get_context("spawn").Process(target=rank_loss_and_grad, args=(1, *args))
+    other.start()
+    try:
+        rank_loss_and_grad(0, *args)
+    finally:
+        other.join(timeout=120)
+    assert other.exitcode == 0
     z, prior = codes_and_prior()
     z.requires_grad_(True)
     reference = imq_mmd(z, prior, SCALES)

@@ -40,9 +40,7 @@ def test_gpu_check_runs_at_the_tiny_size_on_cpu(tmp_path):
         assert row["peak_bytes"] == row["estimate_bytes"] > 0
     assert report["teacher"]["moves"] and report["teacher"]["dtypes"] == ["torch.float32"]
     eager = report["inference"]["eager"]
-    assert (
-        eager["pi05"] > 0
-        and eager["cr"] > 0
-        and eager["cr/pi05"] == pytest.approx(eager["cr"] / eager["pi05"])
-    )
+    assert eager["pi05"] > 0 and eager["cr"] > 0
+    # every timed call computed one chunk: none was popped from CR's action queue, none sampled twice
+    assert eager["chunks_per_call"] == {"pi05": 1.0, "cr": 1.0}
     assert list(report["inference"]) == ["eager"]
