@@ -1,83 +1,387 @@
-"""Unpickling what LeRobot's robot client sends, and nothing else: no byte from a client runs code.
+"""Decoding what LeRobot's robot client sends, without executing it: no byte from a client runs code,
+calls a function on arguments nobody checked, or changes anything outside the message.
 
-LeRobot's async-inference messages are pickles (`RemotePolicyConfig`, `TimedObservation`), and a
-pickle names the callables it wants called. `loads` resolves only the globals in `ALLOWED` (the
-set a real robot client's messages use, found by unpickling them: tests/test_safe_pickle.py) and
-refuses any other with `RefusedGlobal`, the pattern of Python's pickle docs ("Restricting
-Globals"). Two allowed names are narrowed further:
-- `torch.storage._load_from_bytes` (how a pickled tensor carries its storage) calls
-  `torch.load(weights_only=False)` on nested bytes, a second unrestricted unpickler; here it is
-  `torch.load(weights_only=True)`, torch's own allow-listed loader.
-- `numpy.ndarray` is only an argument of `numpy._core.multiarray._reconstruct` (an empty array
-  that the data then fills); called on its own it would allocate any shape a client names, so
-  it resolves to a marker that only that constructor accepts.
+LeRobot's async-inference messages are pickles (`RemotePolicyConfig`, `TimedObservation`). An
+unpickler executes its input, even one whose `find_class` resolves only allow-listed globals:
+REDUCE calls what the stream names on whatever the stream built, BUILD sets attributes on whatever
+the stack holds (an allowed class or function, for every later client), dict keys are hashed in C
+(a tuple nested 300,000 deep overflows the C stack; one shared through memo references 2^40 times
+hashes for hours with the GIL held), and numpy's `__setstate__` trusts its state (an object
+array of the wrong length segfaults it). Checking the stream first and then unpickling it would
+leave each of these to a check of what the unpickler will do. So `loads` never unpickles: the
+decoder below reads the opcodes (`pickletools.genops`) as a small stack machine over plain values,
+and only then are the message's types built, each from values it checks.
+
+Decoding builds only atoms (None, bool, int, float, str, bytes), tuples, lists, dicts with str keys
+and two records: `Global` (a name in `GLOBALS`; any other is refused by name) and `Call` (REDUCE or
+NEWOBJ of a `Global`, with the state of a BUILD that follows it). Nothing is called, set or hashed
+but str. Building then makes a dataclass from exactly its field names, a numeric dtype from its
+short code, an array from raw bytes whose length is its shape times its item size (so no view
+claims more than its bytes hold) and a numpy scalar from exactly one item's bytes.
+
+The limits are those of real messages, recorded from LeRobot's robot client (`hw_to_dataset_features`
+instructions; observations of floats, numpy scalars, uint8 camera and uint16 depth arrays and a task
+string, pickled at protocol 4 as Python 3.12 does and at 5 as 3.14 does; tests/test_safe_pickle.py):
+- only the opcodes in `OPCODES`, which those messages use;
+- at most `MAX_OPCODES` opcodes (the recorded messages: 130 to 370) and nesting at most
+  `MAX_DEPTH` deep (the recorded messages: 7);
+- a memo reference only to an atom, a `Global`, a dtype or a tuple of atoms: real messages share
+  interned strings, globals, dtypes and shape tuples, never a container of containers, so no
+  decoded value is a DAG that would grow when walked;
+- BUILD only on the `Call` just made, once; a global's attributes are never set.
+Torch tensors are refused: LeRobot's robots return numpy arrays and numbers.
+
+A refusal (`Refused`, an `UnpicklingError`) names the opcode, global or field and its type or size,
+never the client's value.
 """
 
-import io
+import math
 import pickle
-from collections import OrderedDict
+import pickletools
+import re
+from dataclasses import dataclass, fields
 
 import numpy as np
-import torch
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
-from lerobot.configs.types import FeatureType, PolicyFeature
+
+MAX_OPCODES = 100_000
+MAX_DEPTH = 10
+PROTOCOLS = (4, 5)
+NUMERIC_DTYPES = {"b1", "u1", "u2", "u4", "u8", "i1", "i2", "i4", "i8", "f2", "f4", "f8"}
+OPCODES = {
+    *("PROTO", "FRAME", "STOP", "MARK", "MEMOIZE", "BINPUT", "LONG_BINPUT", "BINGET", "LONG_BINGET"),
+    *("NONE", "NEWTRUE", "NEWFALSE", "BININT", "BININT1", "BININT2", "LONG1", "BINFLOAT"),
+    *("SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "SHORT_BINBYTES", "BINBYTES", "BINBYTES8"),
+    *("BYTEARRAY8", "EMPTY_TUPLE", "TUPLE1", "TUPLE2", "TUPLE3", "TUPLE", "EMPTY_LIST", "APPEND"),
+    *("APPENDS", "EMPTY_DICT", "SETITEM", "SETITEMS", "STACK_GLOBAL", "REDUCE", "NEWOBJ", "BUILD"),
+}
+ATOMS = (type(None), bool, int, float, str, bytes)
+CONSTANTS = {"NONE": None, "NEWTRUE": True, "NEWFALSE": False, "EMPTY_TUPLE": ()}
+PUSHES = {"BININT", "BININT1", "BININT2", "LONG1", "BINFLOAT", "SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8",
+          "SHORT_BINBYTES", "BINBYTES", "BINBYTES8", "BYTEARRAY8"}  # fmt: skip
+PLAIN_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.]{0,99}")
 
 
-class RefusedGlobal(pickle.UnpicklingError):
-    """A pickle asked for a global outside `ALLOWED`."""
+class Refused(pickle.UnpicklingError):
+    """A message LeRobot's robot client would not send."""
+
+
+class RefusedGlobal(Refused):
+    """A pickle named a global outside `GLOBALS`."""
 
     def __init__(self, module: str, name: str):
-        self.global_name = f"{module}.{name}"
-        super().__init__(
-            f"refused to unpickle the global {self.global_name}: not a type LeRobot's robot client sends"
+        full = f"{module}.{name}"
+        self.global_name = full if PLAIN_NAME.fullmatch(full) else None
+        named = full if self.global_name else f"a global named in {len(full)} characters"
+        super().__init__(f"refused the global {named}: not a type LeRobot's robot client sends")
+
+
+def describe(value) -> str:
+    """A value's type and size, for a refusal: never the value itself."""
+    size = f" of {len(value)}" if isinstance(value, str | bytes | tuple | list | dict) else ""
+    return f"a {type(value).__name__}{size}"
+
+
+@dataclass(eq=False)
+class Global:
+    key: tuple[str, str]
+
+
+UNSET = object()
+
+
+@dataclass(eq=False)
+class Call:
+    """REDUCE (`new=False`) or NEWOBJ of `function` on `args`, with the state of its BUILD."""
+
+    function: Global
+    args: tuple
+    new: bool
+    state: object = UNSET
+
+
+class Decoder:
+    """The opcode stream as a stack machine over plain values (see the module docstring)."""
+
+    def __init__(self):
+        self.stack: list = []
+        self.marks: list[int] = []
+        self.memo: list = []
+        self.depths: dict[int, int] = {}  # id -> nesting depth of each container and Call on the stack
+
+    def depth(self, value) -> int:
+        return self.depths.get(id(value), 0)
+
+    def made(self, value, *children):
+        depth = 1 + max((self.depth(c) for c in children), default=0)
+        if depth > MAX_DEPTH:
+            raise Refused(f"values nested deeper than {MAX_DEPTH}: real messages nest at most 7 deep")
+        self.depths[id(value)] = max(depth, self.depth(value))
+        return value
+
+    def pop_mark(self) -> list:
+        if not self.marks:
+            raise Refused("an opcode needs a MARK the stream did not set")
+        start = self.marks.pop()
+        items, self.stack[start:] = self.stack[start:], []
+        return items
+
+    def pop(self, count: int = 1) -> list:
+        if len(self.stack) - (self.marks[-1] if self.marks else 0) < count:
+            raise Refused("an opcode needs more values than the stream pushed")
+        items, self.stack[-count:] = self.stack[-count:], []
+        return items
+
+    def fetch(self, index: int):
+        if not 0 <= index < len(self.memo):
+            raise Refused("a memo reference to an entry the stream never stored")
+        value = self.memo[index]
+        shareable = (
+            isinstance(value, ATOMS + (Global,))
+            or isinstance(value, tuple)
+            and all(isinstance(v, ATOMS) for v in value)
+            or isinstance(value, Call)
+            and value.function.key == ("numpy", "dtype")
         )
+        if not shareable:
+            raise Refused(
+                f"a memo reference to {describe(value)}: real messages share only atoms, globals, "
+                "dtypes and tuples of atoms"
+            )
+        return value
+
+    def store(self, index: int) -> None:
+        if index != len(self.memo) or not self.stack:
+            raise Refused("a memo store out of order")
+        self.memo.append(self.stack[-1])
+
+    def add_items(self, container, items: list) -> None:
+        if isinstance(container, list):
+            container.extend(items)
+            self.made(container, *items)
+            return
+        if not isinstance(container, dict) or len(items) % 2:
+            raise Refused(f"SETITEM(S) on {describe(container)}")
+        for key, value in zip(items[::2], items[1::2], strict=True):
+            if not isinstance(key, str):
+                raise Refused(f"a dict key that is {describe(key)}: keys are str in every message")
+            if key in container:
+                raise Refused(f"a dict key repeated ({len(key)} characters)")
+            container[key] = value
+        self.made(container, *items[1::2])
+
+    def top(self):
+        if len(self.stack) <= (self.marks[-1] if self.marks else 0):
+            raise Refused("an opcode needs a value the stream did not push")
+        return self.stack[-1]
+
+    def step(self, name: str, arg) -> None:  # one branch per opcode
+        stack = self.stack
+        if name == "PROTO" and arg not in PROTOCOLS:
+            raise Refused(f"pickle protocol {arg}: LeRobot's client sends protocol 4 or 5")
+        elif name in ("PROTO", "FRAME"):
+            pass
+        elif name == "MARK":
+            self.marks.append(len(stack))
+        elif name == "MEMOIZE":
+            self.store(len(self.memo))
+        elif name in ("BINPUT", "LONG_BINPUT"):
+            self.store(arg)
+        elif name in ("BINGET", "LONG_BINGET"):
+            stack.append(self.fetch(arg))
+        elif name in CONSTANTS:
+            stack.append(CONSTANTS[name])
+        elif name == "LONG1" and abs(arg) >= 2**63:
+            raise Refused("an integer over 64 bits")
+        elif name in PUSHES:
+            stack.append(bytes(arg) if name == "BYTEARRAY8" else arg)
+        elif name in ("TUPLE1", "TUPLE2", "TUPLE3", "TUPLE"):
+            items = self.pop_mark() if name == "TUPLE" else self.pop(int(name[-1]))
+            stack.append(self.made(tuple(items), *items))
+        elif name in ("EMPTY_LIST", "EMPTY_DICT"):
+            stack.append(self.made([] if name == "EMPTY_LIST" else {}))
+        elif name in ("APPEND", "SETITEM"):
+            items = self.pop(1 if name == "APPEND" else 2)
+            self.add_items(self.top(), items)
+        elif name in ("APPENDS", "SETITEMS"):
+            items = self.pop_mark()
+            self.add_items(self.top(), items)
+        elif name == "STACK_GLOBAL":
+            module, attribute = self.pop(2)
+            if not (isinstance(module, str) and isinstance(attribute, str)):
+                raise Refused("STACK_GLOBAL of names that are not str")
+            if (module, attribute) not in GLOBALS:
+                raise RefusedGlobal(module, attribute)
+            stack.append(Global((module, attribute)))
+        elif name in ("REDUCE", "NEWOBJ"):
+            function, args = self.pop(2)
+            if not isinstance(function, Global) or not isinstance(args, tuple):
+                raise Refused(f"{name} of {describe(function)} on {describe(args)}")
+            stack.append(self.made(Call(function, args, new=name == "NEWOBJ"), args))
+        elif name == "BUILD":
+            target, state = self.pop(2)
+            if not isinstance(target, Call) or target.state is not UNSET:
+                raise Refused(f"BUILD on {describe(target)}: only on the object just constructed, once")
+            target.state = state
+            stack.append(self.made(target, state))
+        else:  # STOP ends `decode`; every other opcode is refused there
+            raise AssertionError(name)
 
 
-class _NdarrayArgument:
-    """What `numpy.ndarray` resolves to: an argument of `_reconstruct`, never called itself."""
+def decode(data: bytes):
+    """The plain value (atoms, containers, `Global`s and `Call`s) that `data` pickles."""
+    decoder, opcode, position = Decoder(), None, -1
+    try:
+        for count, (opcode, arg, position) in enumerate(pickletools.genops(data)):
+            if count == MAX_OPCODES:
+                raise Refused(f"over {MAX_OPCODES} opcodes: real messages have a few hundred")
+            if opcode.name not in OPCODES:
+                raise Refused(f"the opcode {opcode.name}: not one LeRobot's robot client sends")
+            if opcode.name == "STOP":
+                break
+            decoder.step(opcode.name, arg)
+    except Refused:
+        raise
+    except Exception as error:  # noqa: BLE001  genops on bytes from a client: truncated, malformed
+        raise Refused(f"a malformed pickle ({type(error).__name__})") from None
+    if opcode is None or opcode.name != "STOP" or position + 1 != len(data):
+        raise Refused("a pickle that does not end at its STOP opcode")
+    if len(decoder.stack) != 1 or decoder.marks:
+        raise Refused("a pickle that leaves other than one value")
+    return decoder.stack[0]
 
-    def __call__(self, *args, **kwargs):
-        raise pickle.UnpicklingError("numpy.ndarray is rebuilt only through numpy's _reconstruct")
+
+def exactly(value, expected) -> bool:
+    """value == expected with the same types all the way down (True is not 1, 1.0 is not 1)."""
+    if isinstance(expected, tuple):
+        return isinstance(value, tuple) and len(value) == len(expected) and all(map(exactly, value, expected))
+    return type(value) is type(expected) and value == expected
 
 
-NDARRAY = _NdarrayArgument()
+def build(value):
+    """The message's Python value from a decoded one: containers item by item, each `Call` by the
+    builder `GLOBALS` names for its global."""
+    if isinstance(value, bytes):
+        raise Refused(f"{describe(value)} outside an array: no message field is bytes")
+    if isinstance(value, ATOMS):
+        return value
+    if isinstance(value, tuple | list):
+        return type(value)(build(v) for v in value)
+    if isinstance(value, dict):
+        return {key: build(v) for key, v in value.items()}
+    if isinstance(value, Call):
+        return GLOBALS[value.function.key](value)
+    raise Refused("a bare global where a value belongs")
 
 
-def _reconstruct(subtype, shape, dtype):
-    if subtype is not NDARRAY or tuple(shape) != (0,):
-        raise pickle.UnpicklingError("numpy arrays are rebuilt only as numpy's own pickles build them")
-    return np._core.multiarray._reconstruct(np.ndarray, shape, dtype)
+def instance_of(cls):
+    """A dataclass as pickle writes one: NEWOBJ with no arguments, BUILD with exactly its fields."""
+    names = {f.name for f in fields(cls)}
+
+    def build_instance(call: Call):
+        state = call.state
+        if not (call.new and call.args == () and isinstance(state, dict) and set(state) == names):
+            raise Refused(f"a {cls.__name__} not as pickle writes one: NEWOBJ, then BUILD with its fields")
+        return cls(**{key: build(value) for key, value in state.items()})
+
+    return build_instance
 
 
-def _load_tensor_storage(data: bytes):
-    return torch.load(io.BytesIO(data), weights_only=True)
+def dtype_of(call) -> np.dtype:
+    """numpy's pickle of a numeric dtype: dtype(code, False, True), BUILD (3, order, None, None,
+    None, -1, -1, 0). Object, structured and other dtypes are refused."""
+    if not (isinstance(call, Call) and call.function.key == ("numpy", "dtype")):
+        raise Refused(f"{describe(call)} where a numpy dtype belongs")
+    code, state = call.args[0] if call.args else None, call.state
+    if not (
+        not call.new
+        and isinstance(code, str)
+        and code in NUMERIC_DTYPES
+        and exactly(call.args[1:], (False, True))
+        and isinstance(state, tuple)
+        and len(state) == 8
+        and isinstance(state[1], str)
+        and state[1] in ("<", ">", "|", "=")
+        and exactly(state[:1] + state[2:], (3, None, None, None, -1, -1, 0))
+    ):
+        raise Refused(f"a numpy dtype other than bool, int, uint or float ({sorted(NUMERIC_DTYPES)})")
+    dtype = np.dtype(code)
+    return dtype if state[1] in "|=" else dtype.newbyteorder(state[1])
 
 
-ALLOWED = {
-    ("lerobot.async_inference.helpers", "RemotePolicyConfig"): RemotePolicyConfig,
-    ("lerobot.async_inference.helpers", "TimedObservation"): TimedObservation,
-    ("lerobot.configs.types", "PolicyFeature"): PolicyFeature,
-    ("lerobot.configs.types", "FeatureType"): FeatureType,
-    ("collections", "OrderedDict"): OrderedDict,
-    ("numpy", "dtype"): np.dtype,
-    ("numpy", "ndarray"): NDARRAY,
-    ("numpy._core.multiarray", "_reconstruct"): _reconstruct,
-    ("numpy._core.multiarray", "scalar"): np._core.multiarray.scalar,
-    ("torch._utils", "_rebuild_tensor_v2"): torch._utils._rebuild_tensor_v2,
-    ("torch.storage", "_load_from_bytes"): _load_tensor_storage,
+def array_from(raw, dtype, shape, order: str) -> np.ndarray:
+    """A new array of `shape` from exactly its bytes."""
+    dtype = dtype_of(dtype)
+    if not (isinstance(shape, tuple) and len(shape) <= 8 and all(type(n) is int and n >= 0 for n in shape)):
+        raise Refused(f"an array shape that is {describe(shape)}: a tuple of at most 8 sizes")
+    if not isinstance(raw, bytes) or math.prod(shape) * dtype.itemsize != len(raw):
+        raise Refused(
+            f"an array whose shape claims {math.prod(shape)} items of {dtype.itemsize} bytes; "
+            f"its data is {describe(raw)}"
+        )
+    return np.frombuffer(raw, dtype).reshape(shape, order=order).copy(order="K")
+
+
+def reconstructed_array(call: Call) -> np.ndarray:
+    """Protocol 4: _reconstruct(ndarray, (0,), b'b'), BUILD (1, shape, dtype, fortran, bytes)."""
+    args, state = call.args, call.state
+    if not (
+        not call.new
+        and len(args) == 3
+        and isinstance(args[0], Global)
+        and args[0].key == ("numpy", "ndarray")
+        and exactly(args[1:], ((0,), b"b"))
+        and isinstance(state, tuple)
+        and len(state) == 5
+        and exactly(state[0], 1)
+        and type(state[3]) is bool
+    ):
+        raise Refused("a numpy array not as numpy pickles one (_reconstruct, then its state)")
+    return array_from(state[4], state[2], state[1], "F" if state[3] else "C")
+
+
+def buffer_array(call: Call) -> np.ndarray:
+    """Protocol 5: _frombuffer(bytes, dtype, shape, order)."""
+    args = call.args
+    if (
+        call.new
+        or call.state is not UNSET
+        or len(args) != 4
+        or not (isinstance(args[3], str) and args[3] in "CF")
+    ):
+        raise Refused("a numpy array not as numpy pickles one (_frombuffer(data, dtype, shape, order))")
+    return array_from(args[0], args[1], args[2], args[3])
+
+
+def numpy_scalar(call: Call) -> np.generic:
+    """scalar(dtype, bytes of one item)."""
+    args = call.args
+    if call.new or call.state is not UNSET or len(args) != 2:
+        raise Refused("a numpy scalar not as numpy pickles one (scalar(dtype, bytes))")
+    dtype = dtype_of(args[0])
+    if not isinstance(args[1], bytes) or len(args[1]) != dtype.itemsize:
+        raise Refused(f"a numpy scalar of {dtype.itemsize} bytes whose data is {describe(args[1])}")
+    return np.frombuffer(args[1], dtype)[0]
+
+
+def bare_array_type(call: Call):
+    raise Refused("numpy.ndarray called: arrays are rebuilt only as numpy pickles them")
+
+
+GLOBALS = {
+    ("lerobot.async_inference.helpers", "RemotePolicyConfig"): instance_of(RemotePolicyConfig),
+    ("lerobot.async_inference.helpers", "TimedObservation"): instance_of(TimedObservation),
+    ("numpy", "dtype"): dtype_of,
+    ("numpy", "ndarray"): bare_array_type,
+    ("numpy._core.multiarray", "_reconstruct"): reconstructed_array,
+    ("numpy._core.numeric", "_frombuffer"): buffer_array,
+    ("numpy._core.multiarray", "scalar"): numpy_scalar,
 }
 
 
-class AllowListUnpickler(pickle.Unpickler):
-    def find_class(self, module: str, name: str):
-        if (module, name) not in ALLOWED:
-            raise RefusedGlobal(module, name)
-        return ALLOWED[(module, name)]
-
-
 def loads(data: bytes, expected: type):
-    """Unpickle `data` with only `ALLOWED` globals; the result must be an `expected`."""
-    value = AllowListUnpickler(io.BytesIO(data)).load()
+    """Decode `data` (see the module docstring); the message must be an `expected`."""
+    value = build(decode(data))
     if not isinstance(value, expected):
-        raise pickle.UnpicklingError(f"expected a pickled {expected.__name__}, got {type(value).__name__}")
+        raise Refused(f"expected a pickled {expected.__name__}, got {describe(value)}")
     return value

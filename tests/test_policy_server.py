@@ -2,6 +2,7 @@
 and with what an attacker on the robot's network would send instead."""
 
 import contextlib
+import logging
 import os
 import pickle
 import socket
@@ -23,6 +24,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.transport import services_pb2, services_pb2_grpc
 from lerobot.transport.utils import send_bytes_in_chunks
 from lerobot.utils.feature_utils import hw_to_dataset_features
+import crafted
 from tiny import tiny_config
 
 from lerobot.policies.factory import make_pre_post_processors
@@ -41,12 +43,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def save_checkpoint(directory, adapter: bool, low: float = -1.0, high: float = 1.0):
+def save_checkpoint(
+    directory, adapter: bool, low: float = -1.0, high: float = 1.0, nan_actions: bool = False
+):
     """A CR checkpoint with its processors (state and action quantiles q01 = low, q99 = high);
-    with `adapter`, a LoRA run's checkpoint on a base."""
+    with `adapter`, a LoRA run's checkpoint on a base; with `nan_actions`, one whose action
+    projection has a NaN bias (every action it computes is NaN)."""
     settings = {
         "input_features": {
-            "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
+            "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 48, 64)),
             "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
         },
         "output_features": {"action": PolicyFeature(FeatureType.ACTION, (2,))},
@@ -60,6 +65,8 @@ def save_checkpoint(directory, adapter: bool, low: float = -1.0, high: float = 1
         policy.save_pretrained(base)
         config = tiny_config(**settings, pretrained_path=str(base))
         policy = CRPolicy.from_pretrained(base, config=config).wrap_with_peft(peft_cli_overrides={"r": 4})
+    if nan_actions:
+        torch.nn.init.constant_(policy.model.action_out_proj.bias, float("nan"))
     policy.save_pretrained(directory)
     stats = {
         k: {"q01": torch.full((2,), low), "q99": torch.full((2,), high)}
@@ -128,18 +135,26 @@ def instructions(checkpoint, **overrides) -> services_pb2.PolicySetup:
     return services_pb2.PolicySetup(data=pickle.dumps(RemotePolicyConfig(**fields | overrides)))
 
 
-def robot_observation(front=None) -> dict:
+def robot_observation(**changes) -> dict:
     """A raw observation as LeRobot's robot client reads it from the robot."""
-    if front is None:
-        front = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
-    return {"shoulder.pos": 0.1, "elbow.pos": -0.3, "front": front, "task": "move the dot to the left goal"}
+    front = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    return {
+        "shoulder.pos": 0.1,
+        "elbow.pos": -0.3,
+        "front": front,
+        "task": "move the dot to the left goal",
+    } | changes
 
 
-def observation_chunks(front=None):
+def observation_chunks(timestep: int = 0, **changes):
     """What LeRobot's robot client streams for one observation (`RobotClient.send_observation`)."""
-    observation = robot_observation(front)
-    timed = TimedObservation(timestamp=time.time(), timestep=0, observation=observation, must_go=True)
-    return send_bytes_in_chunks(pickle.dumps(timed), services_pb2.Observation, silent=True)
+    observation = robot_observation(**changes)
+    timed = TimedObservation(timestamp=time.time(), timestep=timestep, observation=observation, must_go=True)
+    return chunks(pickle.dumps(timed))
+
+
+def chunks(data: bytes):
+    return send_bytes_in_chunks(data, services_pb2.Observation, silent=True)
 
 
 def served_actions(stub) -> list:
@@ -169,6 +184,50 @@ def test_policy_server_serves_cr_action_chunks_over_grpc(tmp_path, adapter):
     assert "not supported" not in logs[0]
 
 
+@contextlib.contextmanager
+def in_process_server(checkpoint, **fields):
+    """The policy server in this process (its servicer inspectable, one seed fixing the noise of
+    both sides) on a free loopback port, tried again on another should the port be taken."""
+    for _ in range(3):
+        config = CRPolicyServerConfig(
+            policy_path=str(checkpoint), host="127.0.0.1", port=free_port(), fps=10, **fields
+        )
+        try:
+            server, servicer = make_server(config)
+            break
+        except RuntimeError as error:  # grpc: "Failed to bind"
+            last = error
+    else:
+        raise last
+    server.start()
+    try:
+        yield servicer, config.port
+    finally:
+        server.stop(grace=None)
+
+
+class Client:
+    """A channel of its own (its own connection: a gRPC peer of its own), speaking as LeRobot's
+    robot client does."""
+
+    def __init__(self, port: int):
+        self.channel = grpc.insecure_channel(
+            f"127.0.0.1:{port}", options=[("grpc.use_local_subchannel_pool", 1)]
+        )
+        grpc.channel_ready_future(self.channel).result(timeout=60)
+        self.stub = services_pb2_grpc.AsyncInferenceStub(self.channel)
+
+    def start(self, checkpoint, **overrides):
+        self.stub.Ready(services_pb2.Empty())
+        self.stub.SendPolicyInstructions(instructions(checkpoint, **overrides))
+
+    def chunk(self, seed: int = 11, **changes) -> torch.Tensor:
+        """The actions served for the genuine observation with `changes`, the noise drawn from `seed`."""
+        self.stub.SendObservations(observation_chunks(**changes))
+        torch.manual_seed(seed)
+        return torch.stack([a.get_action() for a in served_actions(self.stub)])
+
+
 def test_a_served_chunk_is_the_checkpoints_own_pipeline_run_in_process(tmp_path, monkeypatch):
     """For the same observation and noise, the chunk served over gRPC equals the checkpoint's
     preprocessor -> predict_action_chunk -> postprocessor in process (the server in this process,
@@ -176,21 +235,11 @@ def test_a_served_chunk_is_the_checkpoints_own_pipeline_run_in_process(tmp_path,
     checkpoint = tmp_path / "checkpoint"
     save_checkpoint(checkpoint, adapter=False, low=-2.0, high=5.0)
     monkeypatch.chdir(tmp_path)  # LeRobot's server writes logs/ into its working directory
-    config = CRPolicyServerConfig(policy_path=str(checkpoint), host="127.0.0.1", port=free_port(), fps=10)
-    server = make_server(config)
-    server.start()
-    try:
-        channel = grpc.insecure_channel(f"127.0.0.1:{config.port}")
-        grpc.channel_ready_future(channel).result(timeout=60)
-        stub = services_pb2_grpc.AsyncInferenceStub(channel)
-        stub.Ready(services_pb2.Empty())
-        stub.SendPolicyInstructions(instructions(checkpoint))
-        stub.SendObservations(observation_chunks())
-        torch.manual_seed(11)
-        served = torch.stack([a.get_action() for a in served_actions(stub)])
-        channel.close()
-    finally:
-        server.stop(grace=None)
+    with in_process_server(checkpoint) as (_, port):
+        robot = Client(port)
+        robot.start(checkpoint)
+        served = robot.chunk(seed=11)
+        robot.channel.close()
     policy = CRPolicy.from_pretrained(checkpoint).eval()
     preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     features = hw_to_dataset_features(ROBOT_FEATURES, "observation", use_video=False)
@@ -239,15 +288,8 @@ def test_policy_server_refuses_what_it_does_not_serve(tmp_path):
         error = refusal(stub.SendObservations, observation_chunks())
         assert error.code() == grpc.StatusCode.FAILED_PRECONDITION  # no instructions yet
 
-        for call, message in (
-            (stub.SendPolicyInstructions, services_pb2.PolicySetup(data=attack)),
-            (
-                stub.SendObservations,
-                iter(send_bytes_in_chunks(attack, services_pb2.Observation, silent=True)),
-            ),
-        ):
-            error = refusal(call, message)
-            assert error.code() == grpc.StatusCode.INVALID_ARGUMENT and refused_global in error.details()
+        error = refusal(stub.SendPolicyInstructions, services_pb2.PolicySetup(data=attack))
+        assert error.code() == grpc.StatusCode.INVALID_ARGUMENT and refused_global in error.details()
         assert not marker.exists()
 
         for overrides, code, named in (
@@ -272,6 +314,9 @@ def test_policy_server_refuses_what_it_does_not_serve(tmp_path):
             assert error.code() == code and named in error.details(), (overrides, error.details())
 
         stub.SendPolicyInstructions(instructions(checkpoint))  # the allowed one loads
+        error = refusal(stub.SendObservations, iter(chunks(attack)))
+        assert error.code() == grpc.StatusCode.INVALID_ARGUMENT and refused_global in error.details()
+        assert not marker.exists()
         error = refusal(stub.SendObservations, observation_chunks(front=np.zeros((48, 64), np.uint8)))
         assert error.code() == grpc.StatusCode.INVALID_ARGUMENT and "'front'" in error.details()
         large = np.zeros((1024, 1024, 3), np.uint8)  # 3 MB > --max_observation_mb=1
@@ -296,3 +341,148 @@ def test_policy_server_refuses_what_it_does_not_serve(tmp_path):
         assert_serves_a_chunk(stub, checkpoint)  # the server still serves
     assert not marker.exists()
     assert "Refused" in logs[0]
+
+
+def observe(stub, data: bytes) -> grpc.StatusCode:
+    """Stream `data` as one observation; the call's status code."""
+    try:
+        stub.SendObservations(iter(chunks(data)))
+    except grpc.RpcError as error:
+        return error.code()
+    return grpc.StatusCode.OK
+
+
+def timed(values: dict, **fields) -> bytes:
+    return pickle.dumps(TimedObservation(**{"timestamp": time.time(), "timestep": 0, "observation": values, "must_go": True} | fields))  # fmt: skip
+
+
+def test_crafted_messages_neither_crash_stall_nor_tamper_with_the_server(tmp_path, monkeypatch):
+    """The attacks of tests/crafted.py and out-of-range values, sent by the session's own client:
+    each refused (INVALID_ARGUMENT) within a second, after each the robot is served the very chunk
+    it was served before (same observation, same noise), and nothing changed: the message
+    classes, how a genuine array decodes, the session's instructions and its loaded policy."""
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint, adapter=False)
+    monkeypatch.chdir(tmp_path)
+    with in_process_server(checkpoint) as (servicer, port):
+        robot = Client(port)
+        robot.start(checkpoint)
+        before = robot.chunk()
+        session = servicer.lerobot_features, servicer.actions_per_chunk, servicer.policy
+        classes = dict(vars(TimedObservation)), dict(vars(RemotePolicyConfig))
+        genuine = pickle.dumps(TimedObservation(0.0, 0, robot_observation()))
+        nan_image = robot_observation(front=np.full((48, 64, 3), np.nan, np.float32))
+        observations = {
+            "object dtype array": crafted.object_array(),
+            "tuple key 300000 deep": crafted.deep_tuple_key(),
+            "tuple key shared 2^40": crafted.shared_tuple_key(),
+            "BUILD on a class": crafted.build_on_a_global(crafted.HELPERS, "TimedObservation", "get_timestep", crafted.integer(0)),
+            "stride-0 tensor": crafted.stride_zero_tensor(),
+            "array over its bytes": crafted.array_claiming((16000, 16000, 3), b"\x00"),
+            "NaN image": timed(nan_image),
+            "NaN state": timed(robot_observation(**{"elbow.pos": float("nan")})),
+            "1e30 state": timed(robot_observation(**{"elbow.pos": 1e30})),
+            "task over --max_task_chars": timed(robot_observation(task="x" * 5000)),
+            "timestamp -1e300": timed(robot_observation(), timestamp=-1e300),
+            "timestep 10^30": timed(robot_observation(), timestep=10**30),
+        }  # fmt: skip
+        for name, data in observations.items():
+            start = time.monotonic()
+            assert observe(robot.stub, data) == grpc.StatusCode.INVALID_ARGUMENT, name
+            assert time.monotonic() - start < 1.0, name
+            assert torch.equal(robot.chunk(), before), name
+        error = refusal(
+            robot.stub.SendPolicyInstructions,
+            services_pb2.PolicySetup(data=crafted.shared_list_policy_type()),
+        )
+        assert error.code() == grpc.StatusCode.INVALID_ARGUMENT and len(error.details()) < 300
+        assert torch.equal(robot.chunk(), before)
+        assert (servicer.lerobot_features, servicer.actions_per_chunk, servicer.policy) == session
+        assert (dict(vars(TimedObservation)), dict(vars(RemotePolicyConfig))) == classes
+        decoded = servicer._load(genuine, TimedObservation).observation
+        assert np.array_equal(decoded["front"], robot_observation()["front"]) and decoded["elbow.pos"] == -0.3
+        robot.channel.close()
+
+
+def test_a_chunk_that_is_not_finite_is_never_sent(tmp_path, monkeypatch):
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint, adapter=False, nan_actions=True)
+    monkeypatch.chdir(tmp_path)
+    with in_process_server(checkpoint, obs_queue_timeout=1.0) as (servicer, port):
+        logged = []
+        servicer.logger.addHandler(handler := logging.Handler())
+        handler.emit = lambda record: logged.append(record.getMessage())
+        robot = Client(port)
+        robot.start(checkpoint)
+        robot.stub.SendObservations(observation_chunks())
+        replies = [robot.stub.GetActions(services_pb2.Empty()) for _ in range(3)]
+        assert all(not getattr(reply, "data", b"") for reply in replies)  # no chunk reached the robot
+        assert any("8 of 8 actions not finite: not sent" in line or "16 of 16" in line for line in logged), (
+            logged
+        )
+        servicer.logger.removeHandler(handler)
+        robot.channel.close()
+
+
+def test_one_robot_at_a_time(tmp_path, monkeypatch):
+    """A second client is refused (PERMISSION_DENIED) on every method while the robot's session is
+    open, its hanging streams hold no worker (the robot's Ready answers within a second), and the
+    robot's chunk and instructions stay its own. When the robot closes its channel with a
+    GetActions pending, the session ends and the other client's instructions open the next."""
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint, adapter=False)
+    monkeypatch.chdir(tmp_path)
+    with in_process_server(checkpoint, obs_queue_timeout=5.0) as (servicer, port):
+        robot, intruder = Client(port), Client(port)
+        robot.start(checkpoint)
+        before = robot.chunk()
+        features = servicer.lerobot_features
+        permuted = hw_to_dataset_features({"elbow.pos": float, "shoulder.pos": float, "front": (48, 64, 3)}, "observation", use_video=False)  # fmt: skip
+        denied = grpc.StatusCode.PERMISSION_DENIED
+        assert refusal(intruder.stub.Ready, services_pb2.Empty()).code() == denied
+        for setup in (instructions(checkpoint), instructions(checkpoint, lerobot_features=permuted)):
+            assert refusal(intruder.stub.SendPolicyInstructions, setup).code() == denied
+        assert (
+            observe(intruder.stub, pickle.dumps(TimedObservation(time.time(), 0, robot_observation(), True)))
+            == denied
+        )
+        robot.stub.SendObservations(observation_chunks())
+        assert (
+            refusal(intruder.stub.GetActions, services_pb2.Empty()).code() == denied
+        )  # the robot's chunk stays queued
+        torch.manual_seed(11)
+        assert torch.equal(torch.stack([a.get_action() for a in served_actions(robot.stub)]), before)
+        assert servicer.lerobot_features is features
+
+        release = threading.Event()
+
+        def hangs():
+            yield services_pb2.Observation(
+                transfer_state=services_pb2.TransferState.TRANSFER_BEGIN, data=b"x"
+            )
+            release.wait(30)
+
+        streams = [
+            intruder.stub.SendObservations.future(hangs()) for _ in range(servicer.config.max_workers + 1)
+        ]
+        time.sleep(0.5)
+        start = time.monotonic()
+        robot.stub.Ready(services_pb2.Empty())  # the session's Ready: not held up by the hanging streams
+        assert time.monotonic() - start < 1.0
+        assert all(stream.exception(timeout=5).code() == denied for stream in streams)
+        release.set()
+        robot.stub.SendPolicyInstructions(instructions(checkpoint))
+        assert torch.equal(robot.chunk(), before)
+
+        pending = robot.stub.GetActions.future(services_pb2.Empty())  # waits for an observation
+        time.sleep(0.5)
+        robot.channel.close()  # the robot stops: its pending call is cancelled, its session ends
+        with contextlib.suppress(grpc.FutureCancelledError, grpc.RpcError):
+            pending.result(timeout=10)
+        time.sleep(0.5)
+        intruder.start(checkpoint)
+        assert torch.equal(intruder.chunk(), before)
+        late = Client(port)  # a new connection now finds the other client's session
+        assert refusal(late.stub.SendPolicyInstructions, instructions(checkpoint)).code() == denied
+        late.channel.close()
+        intruder.channel.close()
