@@ -62,18 +62,18 @@ class EMA:
         self._lerp_targets = [target for target, _ in plain]
         self._lerp_sources = [source for _, source in plain]
 
-    @torch.no_grad()
     def update(self, decay: float) -> None:
         weight = 1.0 - decay
-        if self._lerp_targets:
-            torch._foreach_lerp_(self._lerp_targets, self._lerp_sources, weight)
-        for name, residual in self.residuals.items():
-            target, source = self.pairs[name]
-            chunks = (t.view(-1).split(CHUNK) for t in (target, residual, source))
-            for w, r, theta in zip(*chunks, strict=True):
-                exact = w.float().add_(r).lerp_(theta.float(), weight)
-                w.copy_(exact)
-                r.copy_(exact.sub_(w))
+        with torch.no_grad():
+            if self._lerp_targets:
+                torch._foreach_lerp_(self._lerp_targets, self._lerp_sources, weight)
+            for name, residual in self.residuals.items():
+                target, source = self.pairs[name]
+                chunks = (t.view(-1).split(CHUNK) for t in (target, residual, source))
+                for w, r, theta in zip(*chunks, strict=True):
+                    exact = w.float().add_(r).lerp_(theta.float(), weight)
+                    w.copy_(exact)
+                    r.copy_(exact.sub_(w))
 
     def trained_state(self) -> dict[str, Tensor]:
         """The teacher's trained weights by name (what the teacher does not share with the student)."""
@@ -83,21 +83,23 @@ class EMA:
         """The bfloat16 residuals by name (saved beside `trained_state`)."""
         return dict(self.residuals)
 
-    @torch.no_grad()
     def load(self, weights: dict[str, Tensor], residuals: dict[str, Tensor]) -> None:
         """Set the teacher's trained weights and residuals from a saved `trained_state` and
         `state_dict`, saved in either precision: the EMA e = w + r carries over. In the precision
         it was saved in, w and r load as saved (a resume continues exactly); a bfloat16 save in
         float32 loads w = e; a float32 save in bfloat16 loads w = bf16(e), r = bf16(e - w)."""
-        for name, (target, _) in self.pairs.items():
-            residual = residuals.get(name)
-            if residual is None and weights[name].dtype == torch.bfloat16:
-                raise KeyError(f"{name}: a bfloat16 teacher weight saved without its EMA residual")
-            if name in self.residuals and residual is not None:
-                target.copy_(weights[name])
-                self.residuals[name].copy_(residual)
-                continue
-            exact = weights[name].float() if residual is None else weights[name].float() + residual.float()
-            target.copy_(exact)
-            if name in self.residuals:
-                self.residuals[name].copy_(exact.sub_(target.float()))
+        with torch.no_grad():
+            for name, (target, _) in self.pairs.items():
+                residual = residuals.get(name)
+                if residual is None and weights[name].dtype == torch.bfloat16:
+                    raise KeyError(f"{name}: a bfloat16 teacher weight saved without its EMA residual")
+                if name in self.residuals and residual is not None:
+                    target.copy_(weights[name])
+                    self.residuals[name].copy_(residual)
+                    continue
+                exact = (
+                    weights[name].float() if residual is None else weights[name].float() + residual.float()
+                )
+                target.copy_(exact)
+                if name in self.residuals:
+                    self.residuals[name].copy_(exact.sub_(target.float()))

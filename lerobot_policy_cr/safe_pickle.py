@@ -155,13 +155,14 @@ class Decoder:
             raise Refused("a memo store out of order")
         self.memo.append(self.stack[-1])
 
-    def add_items(self, container, items: list) -> None:
-        if isinstance(container, list):
+    def add_items(self, container, items: list, keyed: bool) -> None:
+        """APPEND(S) (`keyed=False`) onto a list, SETITEM(S) onto a dict."""
+        if not keyed and isinstance(container, list):
             container.extend(items)
             self.made(container, *items)
             return
-        if not isinstance(container, dict) or len(items) % 2:
-            raise Refused(f"SETITEM(S) on {describe(container)}")
+        if not keyed or not isinstance(container, dict) or len(items) % 2:
+            raise Refused(f"{'SETITEM(S)' if keyed else 'APPEND(S)'} on {describe(container)}")
         for key, value in zip(items[::2], items[1::2], strict=True):
             if not isinstance(key, str):
                 raise Refused(f"a dict key that is {describe(key)}: keys are str in every message")
@@ -191,7 +192,7 @@ class Decoder:
             stack.append(self.fetch(arg))
         elif name in CONSTANTS:
             stack.append(CONSTANTS[name])
-        elif name == "LONG1" and abs(arg) >= 2**63:
+        elif name == "LONG1" and not -(2**63) <= arg < 2**63:
             raise Refused("an integer over 64 bits")
         elif name in PUSHES:
             stack.append(bytes(arg) if name == "BYTEARRAY8" else arg)
@@ -202,10 +203,10 @@ class Decoder:
             stack.append(self.made([] if name == "EMPTY_LIST" else {}))
         elif name in ("APPEND", "SETITEM"):
             items = self.pop(1 if name == "APPEND" else 2)
-            self.add_items(self.top(), items)
+            self.add_items(self.top(), items, keyed=name == "SETITEM")
         elif name in ("APPENDS", "SETITEMS"):
             items = self.pop_mark()
-            self.add_items(self.top(), items)
+            self.add_items(self.top(), items, keyed=name == "SETITEMS")
         elif name == "STACK_GLOBAL":
             module, attribute = self.pop(2)
             if not (isinstance(module, str) and isinstance(attribute, str)):
@@ -274,17 +275,19 @@ def build(value):
     raise Refused("a bare global where a value belongs")
 
 
-def instance_of(cls):
-    """A dataclass as pickle writes one: NEWOBJ with no arguments, BUILD with exactly its fields."""
+MESSAGES = {
+    ("lerobot.async_inference.helpers", "RemotePolicyConfig"): RemotePolicyConfig,
+    ("lerobot.async_inference.helpers", "TimedObservation"): TimedObservation,
+}
+
+
+def message_instance(call: Call):
+    """A message dataclass as pickle writes one: NEWOBJ with no arguments, BUILD with exactly its fields."""
+    cls, state = MESSAGES[call.function.key], call.state
     names = {f.name for f in fields(cls)}
-
-    def build_instance(call: Call):
-        state = call.state
-        if not (call.new and call.args == () and isinstance(state, dict) and set(state) == names):
-            raise Refused(f"a {cls.__name__} not as pickle writes one: NEWOBJ, then BUILD with its fields")
-        return cls(**{key: build(value) for key, value in state.items()})
-
-    return build_instance
+    if not (call.new and call.args == () and isinstance(state, dict) and set(state) == names):
+        raise Refused(f"a {cls.__name__} not as pickle writes one: NEWOBJ, then BUILD with its fields")
+    return cls(**{key: build(value) for key, value in state.items()})
 
 
 def dtype_of(call) -> np.dtype:
@@ -347,7 +350,7 @@ def buffer_array(call: Call) -> np.ndarray:
         call.new
         or call.state is not UNSET
         or len(args) != 4
-        or not (isinstance(args[3], str) and args[3] in "CF")
+        or not (isinstance(args[3], str) and args[3] in ("C", "F"))
     ):
         raise Refused("a numpy array not as numpy pickles one (_frombuffer(data, dtype, shape, order))")
     return array_from(args[0], args[1], args[2], args[3])
@@ -369,8 +372,7 @@ def bare_array_type(call: Call):
 
 
 GLOBALS = {
-    ("lerobot.async_inference.helpers", "RemotePolicyConfig"): instance_of(RemotePolicyConfig),
-    ("lerobot.async_inference.helpers", "TimedObservation"): instance_of(TimedObservation),
+    **dict.fromkeys(MESSAGES, message_instance),
     ("numpy", "dtype"): dtype_of,
     ("numpy", "ndarray"): bare_array_type,
     ("numpy._core.multiarray", "_reconstruct"): reconstructed_array,
@@ -381,7 +383,13 @@ GLOBALS = {
 
 def loads(data: bytes, expected: type):
     """Decode `data` (see the module docstring); the message must be an `expected`."""
-    value = build(decode(data))
+    decoded = decode(data)
+    try:
+        value = build(decoded)
+    except Refused:
+        raise
+    except Exception as error:  # noqa: BLE001  a check above missed a case: still a refusal, never a crash
+        raise Refused(f"a value numpy or the message type refused ({type(error).__name__})") from None
     if not isinstance(value, expected):
         raise Refused(f"expected a pickled {expected.__name__}, got {describe(value)}")
     return value

@@ -28,7 +28,6 @@ class ThoughtInterface(nn.Module):
             if near_identity:
                 self.start_near_identity()
 
-    @torch.no_grad()
     def start_near_identity(self, margin: float = 4.0) -> None:
         """Initialise p_psi(q_phi(tau)) ~ P^T P tau, P (d_z, D) semi-orthogonal (`wae_near_identity_init`).
 
@@ -39,18 +38,19 @@ class ThoughtInterface(nn.Module):
         it starts keeping tau's component in a random d_z-dim subspace. Why, with the measurement:
         `CRConfig.wae_near_identity_init`.
         """
-        width, latent = self.encoder[0].in_features, self.encoder[2].out_features
-        projection = nn.init.orthogonal_(torch.empty(latent, width))  # orthonormal rows or columns
-        shift = torch.full((width,), margin)
-        layers = {  # (the layer before the GELU, the layer after it): weights
-            (self.encoder[0], self.encoder[2]): (torch.eye(width), projection),
-            (self.decoder[0], self.decoder[2]): (projection.T, torch.eye(width)),
-        }
-        for (first, last), (first_weight, last_weight) in layers.items():
-            first.weight.copy_(first_weight)
-            first.bias.copy_(shift)
-            last.weight.copy_(last_weight)
-            last.bias.copy_(-last_weight @ shift)
+        with torch.no_grad():
+            width, latent = self.encoder[0].in_features, self.encoder[2].out_features
+            projection = nn.init.orthogonal_(torch.empty(latent, width))  # orthonormal rows or columns
+            shift = torch.full((width,), margin)
+            layers = {  # (the layer before the GELU, the layer after it): weights
+                (self.encoder[0], self.encoder[2]): (torch.eye(width), projection),
+                (self.decoder[0], self.decoder[2]): (projection.T, torch.eye(width)),
+            }
+            for (first, last), (first_weight, last_weight) in layers.items():
+                first.weight.copy_(first_weight)
+                first.bias.copy_(shift)
+                last.weight.copy_(last_weight)
+                last.bias.copy_(-last_weight @ shift)
 
     def encode(self, tau: Tensor) -> Tensor:
         """tau (..., D) -> shared code z (..., d_z), or tau itself without the Gaussian latent."""

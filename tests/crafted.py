@@ -140,3 +140,46 @@ def stride_zero_tensor() -> bytes:
     one stored float (stride 0): refused by its name, before an argument is read."""
     rebuild = global_("torch._utils", "_rebuild_tensor_v2")
     return observation(fields(front=rebuild + pickle.EMPTY_TUPLE + pickle.REDUCE))
+
+
+def tuple_of(*items: bytes) -> bytes:
+    return pickle.MARK + b"".join(items) + pickle.TUPLE
+
+
+DTYPE_ARGS = tuple_of(text("u1"), pickle.NEWFALSE, pickle.NEWTRUE)
+DTYPE_STATE = tuple_of(
+    integer(3), text("|"), pickle.NONE, pickle.NONE, pickle.NONE, integer(-1), integer(-1), integer(0)
+)
+
+
+def dtype(args: bytes = DTYPE_ARGS, state: bytes = DTYPE_STATE, op: bytes = pickle.REDUCE) -> bytes:
+    """numpy's pickle of dtype('u1'), or of what `args`, `state` and `op` make of it."""
+    return global_("numpy", "dtype") + args + op + state + pickle.BUILD
+
+
+ARRAY_ARGS = tuple_of(global_("numpy", "ndarray"), integer(0) + pickle.TUPLE1, data(b"b"))
+
+
+def array(
+    args: bytes = ARRAY_ARGS, version: bytes = integer(1), shape: bytes = tuple_of(integer(2), integer(3)),
+    dtype_: bytes | None = None, fortran: bytes = pickle.NEWFALSE, raw: bytes = data(bytes(range(6))),
+    op: bytes = pickle.REDUCE,
+) -> bytes:  # fmt: skip
+    """numpy's protocol 4 pickle of np.arange(6, dtype=uint8).reshape(2, 3), or a variant of it."""
+    state = tuple_of(version, shape, dtype() if dtype_ is None else dtype_, fortran, raw)
+    return global_("numpy._core.multiarray", "_reconstruct") + args + op + state + pickle.BUILD
+
+
+def buffer_array(
+    raw: bytes = data(bytes(range(6))), shape: bytes = tuple_of(integer(2), integer(3)), order: bytes = text("C"),
+    extra: bytes = b"", after: bytes = b"",
+) -> bytes:  # fmt: skip
+    """numpy's protocol 5 pickle of the same array (_frombuffer), or a variant of it."""
+    args = tuple_of(raw, dtype(), shape, order, extra)
+    return global_("numpy._core.numeric", "_frombuffer") + args + pickle.REDUCE + after
+
+
+def scalar(args: bytes = b"", op: bytes = pickle.REDUCE, after: bytes = b"") -> bytes:
+    """numpy's pickle of np.uint8(7), or a variant of it."""
+    args = args or tuple_of(dtype(), data(b"\x07"))
+    return global_("numpy._core.multiarray", "scalar") + args + op + after

@@ -180,3 +180,249 @@ def test_an_allowed_type_in_the_wrong_message_is_refused():
         safe_pickle.Refused, match="expected a pickled TimedObservation, got a RemotePolicyConfig"
     ):
         safe_pickle.loads(pickle.dumps(specs), TimedObservation)
+
+
+def decoded_front(value: bytes):
+    """`value` (a pickled value) as the decoder builds it inside an observation."""
+    return safe_pickle.loads(crafted.observation(crafted.fields(front=value)), TimedObservation).observation[
+        "front"
+    ]
+
+
+T, F, N = pickle.NEWTRUE, pickle.NEWFALSE, pickle.NONE
+i, s, b, tup = crafted.integer, crafted.text, crafted.data, crafted.tuple_of
+
+
+def dtype_state(order: str = "|", *rest: bytes) -> bytes:
+    return tup(i(3), s(order), *(rest or (N, N, N, i(-1), i(-1), i(0))))
+
+
+def f4(order: str, code: str = "f4") -> bytes:
+    return crafted.dtype(tup(s(code), F, T), dtype_state(order))
+
+
+GENUINE_FORMS = {
+    "array": (crafted.array(), np.arange(6, dtype=np.uint8).reshape(2, 3)),
+    "fortran array": (crafted.array(fortran=T), np.arange(6, dtype=np.uint8).reshape((2, 3), order="F")),
+    "8-dim array": (crafted.array(shape=tup(*[i(1)] * 8), raw=b(b"\x05")), np.full((1,) * 8, 5, np.uint8)),
+    "empty array": (crafted.array(shape=tup(i(0), i(3)), raw=b(b"")), np.zeros((0, 3), np.uint8)),
+    "buffer array": (crafted.buffer_array(), np.arange(6, dtype=np.uint8).reshape(2, 3)),
+    "fortran buffer": (crafted.buffer_array(order=s("F")), np.arange(6, dtype=np.uint8).reshape((2, 3), order="F")),
+    "scalar": (crafted.scalar(), np.uint8(7)),
+    "little-endian f4": (crafted.scalar(tup(f4("<"), b(np.float32(1.5).tobytes()))), np.float32(1.5)),
+    "big-endian i2": (crafted.scalar(tup(f4(">", "i2"), b(b"\x01\x02"))), np.dtype(">i2").type(258)),
+    "native f8": (crafted.scalar(tup(f4("=", "f8"), b(np.float64(-2.0).tobytes()))), np.float64(-2.0)),
+    "bool": (crafted.scalar(tup(f4("|", "b1"), b(b"\x01"))), np.bool_(True)),
+    "int64 max": (pickle.LONG1 + bytes([8]) + (2**63 - 1).to_bytes(8, "little", signed=True), 2**63 - 1),
+    "int64 min": (pickle.LONG1 + bytes([8]) + (-(2**63)).to_bytes(8, "little", signed=True), -(2**63)),
+    "shared dtype": (tup(crafted.dtype() + pickle.MEMOIZE, s("x")), None),  # only decodes; checked below
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", [n for n in GENUINE_FORMS if GENUINE_FORMS[n][1] is not None])
+def test_the_forms_numpy_and_pickle_write_decode_to_their_values(name):
+    data, expected = GENUINE_FORMS[name]
+    got = decoded_front(data)
+    assert type(got) is type(expected)
+    if isinstance(expected, np.ndarray):
+        assert got.dtype == expected.dtype and got.shape == expected.shape and np.array_equal(got, expected)
+        assert got.flags.f_contiguous == expected.flags.f_contiguous and got.flags.writeable
+    else:
+        assert got == expected and getattr(got, "dtype", None) == getattr(expected, "dtype", None)
+
+
+BAD_ARGS = tup(s("u1"), F, T)
+BREACHES = {
+    # dtypes
+    "dtype object": (crafted.dtype(tup(s("O8"), F, T)), "dtype other than"),
+    "dtype code not str": (crafted.dtype(tup(i(1), F, T)), "dtype other than"),
+    "dtype align True": (crafted.dtype(tup(s("u1"), T, T)), "dtype other than"),
+    "dtype copy False": (crafted.dtype(tup(s("u1"), F, F)), "dtype other than"),
+    "dtype int flag": (crafted.dtype(tup(s("u1"), i(0), T)), "dtype other than"),
+    "dtype two args": (crafted.dtype(tup(s("u1"), F)), "dtype other than"),
+    "dtype no args": (crafted.dtype(tup()), "dtype other than"),
+    "dtype version 4": (crafted.dtype(BAD_ARGS, tup(i(4), s("|"), N, N, N, i(-1), i(-1), i(0))), "dtype other than"),
+    "dtype order !": (crafted.dtype(BAD_ARGS, dtype_state("!")), "dtype other than"),
+    "dtype order int": (crafted.dtype(BAD_ARGS, tup(i(3), i(0), N, N, N, i(-1), i(-1), i(0))), "dtype other than"),
+    "dtype names": (crafted.dtype(BAD_ARGS, dtype_state("|", N, s("x"), N, i(-1), i(-1), i(0))), "dtype other than"),
+    "dtype fields": (crafted.dtype(BAD_ARGS, dtype_state("|", N, N, s("x"), i(-1), i(-1), i(0))), "dtype other than"),
+    "dtype subarray": (crafted.dtype(BAD_ARGS, dtype_state("|", s("x"), N, N, i(-1), i(-1), i(0))), "dtype other than"),
+    "dtype elsize": (crafted.dtype(BAD_ARGS, dtype_state("|", N, N, N, i(2), i(-1), i(0))), "dtype other than"),
+    "dtype alignment": (crafted.dtype(BAD_ARGS, dtype_state("|", N, N, N, i(-1), i(2), i(0))), "dtype other than"),
+    "dtype flags": (crafted.dtype(BAD_ARGS, dtype_state("|", N, N, N, i(-1), i(-1), i(63))), "dtype other than"),
+    "dtype 7-state": (crafted.dtype(BAD_ARGS, tup(i(3), s("|"), N, N, N, i(-1), i(-1))), "dtype other than"),
+    "dtype list state": (crafted.dtype(BAD_ARGS, pickle.EMPTY_LIST), "dtype other than"),
+    "dtype NEWOBJ": (crafted.dtype(op=pickle.NEWOBJ), "dtype other than"),
+    "dtype unbuilt": (crafted.scalar(tup(crafted.global_("numpy", "dtype") + BAD_ARGS + pickle.REDUCE, b(b"\x07"))), "dtype other than"),
+    "dtype a str": (crafted.scalar(tup(s("u1"), b(b"\x07"))), "where a numpy dtype belongs"),
+    "dtype a scalar": (crafted.scalar(tup(crafted.scalar(), b(b"\x07"))), "where a numpy dtype belongs"),
+    "dtype alone": (crafted.dtype(), "expected"),  # a bare dtype where an array belongs is fine to build...
+    # protocol 4 arrays
+    "array of dtype": (crafted.array(args=tup(crafted.global_("numpy", "dtype"), i(0) + pickle.TUPLE1, b(b"b"))), "not as numpy pickles one"),
+    "array of a str": (crafted.array(args=tup(s("x"), i(0) + pickle.TUPLE1, b(b"b"))), "not as numpy pickles one"),
+    "array shape (1,)": (crafted.array(args=tup(crafted.global_("numpy", "ndarray"), i(1) + pickle.TUPLE1, b(b"b"))), "not as numpy pickles one"),
+    "array tag c": (crafted.array(args=tup(crafted.global_("numpy", "ndarray"), i(0) + pickle.TUPLE1, b(b"c"))), "not as numpy pickles one"),
+    "array two args": (crafted.array(args=tup(crafted.global_("numpy", "ndarray"), i(0) + pickle.TUPLE1)), "not as numpy pickles one"),
+    "array version 2": (crafted.array(version=i(2)), "not as numpy pickles one"),
+    "array fortran int": (crafted.array(fortran=i(0)), "not as numpy pickles one"),
+    "array NEWOBJ": (crafted.array(op=pickle.NEWOBJ), "not as numpy pickles one"),
+    "array unbuilt": (crafted.global_("numpy._core.multiarray", "_reconstruct") + crafted.ARRAY_ARGS + pickle.REDUCE, "not as numpy pickles one"),
+    "array 4-state": (crafted.global_("numpy._core.multiarray", "_reconstruct") + crafted.ARRAY_ARGS + pickle.REDUCE + tup(i(1), tup(i(6)), crafted.dtype(), F) + pickle.BUILD, "not as numpy pickles one"),
+    "array short": (crafted.array(raw=b(bytes(5))), "claims 6 items of 1 bytes"),
+    "array long": (crafted.array(raw=b(bytes(7))), "claims 6 items of 1 bytes"),
+    "array str data": (crafted.array(raw=s("abcdef")), "its data is a str"),
+    "array list shape": (crafted.array(shape=pickle.EMPTY_LIST + pickle.MARK + i(6) + pickle.APPENDS), "shape that is a list"),
+    "array negative": (crafted.array(shape=tup(i(-2), i(-3))), "shape that is a tuple of 2"),
+    "array bool dim": (crafted.array(shape=tup(T, i(6))), "shape that is a tuple of 2"),
+    "array 9 dims": (crafted.array(shape=tup(*[i(1)] * 9), raw=b(b"\x05")), "shape that is a tuple of 9"),
+    "array f4 short": (crafted.array(dtype_=f4("<"), raw=b(bytes(6))), "claims 6 items of 4 bytes"),
+    # protocol 5 arrays
+    "buffer order X": (crafted.buffer_array(order=s("X")), "_frombuffer"),
+    "buffer order CF": (crafted.buffer_array(order=s("CF")), "_frombuffer"),
+    "buffer order int": (crafted.buffer_array(order=i(0)), "_frombuffer"),
+    "buffer 5 args": (crafted.buffer_array(extra=N), "_frombuffer"),
+    "buffer 3 args": (crafted.global_("numpy._core.numeric", "_frombuffer") + tup(b(bytes(6)), crafted.dtype(), tup(i(6))) + pickle.REDUCE, "_frombuffer"),
+    "buffer built": (crafted.buffer_array(after=N + pickle.BUILD), "_frombuffer"),
+    "buffer NEWOBJ": (crafted.global_("numpy._core.numeric", "_frombuffer") + tup(b(bytes(6)), crafted.dtype(), tup(i(6)), s("C")) + pickle.NEWOBJ, "_frombuffer"),
+    "buffer short": (crafted.buffer_array(raw=b(bytes(5))), "claims 6 items"),
+    # numpy scalars
+    "scalar 2 bytes": (crafted.scalar(tup(crafted.dtype(), b(b"\x07\x07"))), "scalar of 1 bytes whose data is a bytes of 2"),
+    "scalar str data": (crafted.scalar(tup(crafted.dtype(), s("x"))), "whose data is a str"),
+    "scalar 3 args": (crafted.scalar(tup(crafted.dtype(), b(b"\x07"), N)), "scalar(dtype, bytes)"),
+    "scalar 1 arg": (crafted.scalar(tup(crafted.dtype())), "scalar(dtype, bytes)"),
+    "scalar built": (crafted.scalar(after=N + pickle.BUILD), "scalar(dtype, bytes)"),
+    "scalar NEWOBJ": (crafted.scalar(op=pickle.NEWOBJ), "scalar(dtype, bytes)"),
+    "ndarray called": (crafted.global_("numpy", "ndarray") + tup(tup(i(2))) + pickle.REDUCE, "numpy.ndarray called"),
+    # values
+    "bytes value": (b(b"x"), "outside an array"),
+    "bare global": (crafted.global_("numpy", "dtype"), "bare global"),
+    "int over 64 bits": (pickle.LONG1 + bytes([9]) + (2**63).to_bytes(9, "little", signed=True), "over 64 bits"),
+    "int under 64 bits": (pickle.LONG1 + bytes([9]) + (-(2**63) - 1).to_bytes(9, "little", signed=True), "over 64 bits"),
+    # the stack machine
+    "memo never stored": (crafted.get(3), "never stored"),
+    "memo out of order": (N + pickle.BINPUT + bytes([2]), "memo store out of order"),
+    "memo of a dict": (pickle.EMPTY_DICT + pickle.MEMOIZE + pickle.POP + crafted.get(0) if False else tup(pickle.EMPTY_DICT + pickle.MEMOIZE, crafted.get(0)), "memo reference to a dict"),
+    "memo of a list": (tup(pickle.EMPTY_LIST + pickle.MEMOIZE, crafted.get(0)), "memo reference to a list"),
+    "memo of a nested tuple": (tup(tup(tup(i(1))) + pickle.MEMOIZE, crafted.get(0)), "memo reference to a tuple of 1"),
+    "memo of a scalar": (tup(crafted.scalar() + pickle.MEMOIZE, crafted.get(0)), "memo reference to a Call"),
+    "global of an int": (i(1) + s("x") + pickle.STACK_GLOBAL, "names that are not str"),
+    "REDUCE of a str": (s("x") + pickle.EMPTY_TUPLE + pickle.REDUCE, "REDUCE of a str"),
+    "REDUCE on a list": (crafted.global_("numpy", "dtype") + pickle.EMPTY_LIST + pickle.REDUCE, "on a list"),
+    "BUILD on a dict": (pickle.EMPTY_DICT + N + pickle.BUILD, "BUILD on a dict"),
+    "BUILD twice": (crafted.dtype() + N + pickle.BUILD, "BUILD on a Call"),
+    "SETITEMS on a list": (pickle.EMPTY_LIST + pickle.MARK + s("k") + N + pickle.SETITEMS, "SETITEM(S) on a list"),
+    "SETITEM on a list": (pickle.EMPTY_LIST + s("k") + N + pickle.SETITEM, "SETITEM(S) on a list"),
+    "APPEND on a dict": (pickle.EMPTY_DICT + N + pickle.APPEND, "APPEND(S) on a dict"),
+    "APPENDS on a dict": (pickle.EMPTY_DICT + pickle.MARK + N + N + pickle.APPENDS, "APPEND(S) on a dict"),
+    "SETITEM on a str": (s("x") + s("k") + N + pickle.SETITEM, "SETITEM(S) on a str"),
+    "SETITEMS of three": (pickle.EMPTY_DICT + pickle.MARK + s("k") + N + s("j") + pickle.SETITEMS, "SETITEM(S) on a dict"),
+    "key repeated": (pickle.EMPTY_DICT + pickle.MARK + s("k") + N + s("k") + N + pickle.SETITEMS, "repeated (1 characters)"),
+    "int key": (pickle.EMPTY_DICT + i(1) + N + pickle.SETITEM, "key that is a int"),
+    "GLOBAL opcode": (pickle.GLOBAL + b"numpy\ndtype\n", "the opcode GLOBAL"),
+    "DUP opcode": (N + pickle.DUP + pickle.TUPLE2, "the opcode DUP"),
+}  # fmt: skip
+del BREACHES["dtype alone"]
+
+
+@pytest.mark.parametrize("name", list(BREACHES))
+def test_each_rule_of_the_decoder_refuses_its_breach(name):
+    """Every check of the decoder and the builders, breached alone inside an otherwise genuine
+    observation; each breach is refused with the message of its own check."""
+    value, refusal = BREACHES[name]
+    with pytest.raises(safe_pickle.Refused, match=re.escape(refusal)):
+        decoded_front(value)
+
+
+@pytest.mark.parametrize(
+    "data, refusal",
+    [
+        (pickle.dumps(None, protocol=3), "pickle protocol 3"),
+        (b"", "malformed"),
+        (b"\x80\x04)\x85", "malformed"),
+        (b"\x80\x04" + pickle.TUPLE + b".", "needs a MARK"),
+        (b"\x80\x04N" + pickle.TUPLE2 + b".", "needs more values"),
+        (b"\x80\x04N(N" + pickle.TUPLE2 + b"t.", "needs more values"),
+        (b"\x80\x04(N" + pickle.APPEND + b"t.", "did not push"),
+        (b"\x80\x04" + pickle.BINPUT + b"\x00.", "memo store out of order"),
+        (b"\x80\x04NN.", "other than one value"),
+        (b"\x80\x04(N.", "other than one value"),
+        (pickle.dumps([1, 2]), "expected a pickled TimedObservation, got a list of 2"),
+        (pickle.dumps("abc"), "got a str of 3"),
+    ],
+    ids=[
+        "protocol 3",
+        "empty",
+        "no STOP",
+        "no MARK",
+        "TUPLE2 of one",
+        "TUPLE2 over a MARK",
+        "APPEND on nothing",
+        "memo store of nothing",
+        "two values",
+        "open MARK",
+        "a list",
+        "a str",
+    ],
+)
+def test_whole_messages_that_are_not_one_genuine_pickle_are_refused(data, refusal):
+    with pytest.raises(safe_pickle.Refused, match=re.escape(refusal)):
+        safe_pickle.loads(data, TimedObservation)
+
+
+MESSAGE_BREACHES = {
+    "REDUCE": crafted.message(crafted.global_(crafted.HELPERS, "TimedObservation") + pickle.EMPTY_TUPLE + pickle.REDUCE + crafted.fields(timestamp=N, timestep=N, observation=N, must_go=N) + pickle.BUILD),
+    "NEWOBJ args": crafted.message(crafted.global_(crafted.HELPERS, "TimedObservation") + tup(N) + pickle.NEWOBJ + crafted.fields(timestamp=N, timestep=N, observation=N, must_go=N) + pickle.BUILD),
+    "tuple state": crafted.message(crafted.instance(crafted.HELPERS, "TimedObservation", tup(N, N))),
+    "field missing": crafted.message(crafted.instance(crafted.HELPERS, "TimedObservation", crafted.fields(timestamp=N, timestep=N, observation=N))),
+    "field added": crafted.message(crafted.instance(crafted.HELPERS, "TimedObservation", crafted.fields(timestamp=N, timestep=N, observation=N, must_go=N, extra=N))),
+    "unbuilt": crafted.message(crafted.global_(crafted.HELPERS, "TimedObservation") + pickle.EMPTY_TUPLE + pickle.NEWOBJ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", list(MESSAGE_BREACHES))
+def test_a_message_is_built_only_from_its_own_fields(name):
+    with pytest.raises(safe_pickle.Refused, match="a TimedObservation not as pickle writes one"):
+        safe_pickle.loads(MESSAGE_BREACHES[name], TimedObservation)
+
+
+def test_the_opcode_and_depth_limits_are_where_the_decoder_says():
+    def nones(count: int) -> bytes:
+        return crafted.observation(pickle.EMPTY_LIST + pickle.MARK + N * count + pickle.APPENDS)
+
+    base = len(list(pickletools.genops(nones(0))))
+    at_limit = nones(safe_pickle.MAX_OPCODES - base)
+    assert len(list(pickletools.genops(at_limit))) == safe_pickle.MAX_OPCODES
+    assert len(safe_pickle.loads(at_limit, TimedObservation).observation) == safe_pickle.MAX_OPCODES - base
+    with pytest.raises(safe_pickle.Refused, match="opcodes"):
+        safe_pickle.loads(nones(safe_pickle.MAX_OPCODES - base + 1), TimedObservation)
+
+    def nested(levels: int) -> bytes:  # observation = [[...[]...]], `levels` lists
+        return crafted.observation(pickle.EMPTY_LIST * levels + pickle.APPEND * (levels - 1))
+
+    def decodes(data: bytes) -> bool:
+        try:
+            safe_pickle.loads(data, TimedObservation)
+        except safe_pickle.Refused:
+            return False
+        return True
+
+    deepest = max(n for n in range(1, 20) if decodes(nested(n)))
+    assert max_depth(nested(deepest)) == safe_pickle.MAX_DEPTH
+    assert safe_pickle.loads(nested(deepest), TimedObservation).observation == eval(
+        "[" * deepest + "]" * deepest
+    )
+    with pytest.raises(safe_pickle.Refused, match="nested deeper than 10"):
+        safe_pickle.loads(nested(deepest + 1), TimedObservation)
+
+
+def test_a_memo_reference_may_share_what_real_messages_share():
+    shared = tup(tup(i(48), i(64)) + pickle.MEMOIZE, crafted.get(0), s("k") + pickle.MEMOIZE, crafted.get(1),
+                 crafted.dtype() + pickle.MEMOIZE, crafted.get(2), crafted.global_("numpy", "dtype") + pickle.MEMOIZE)  # fmt: skip
+    with pytest.raises(
+        safe_pickle.Refused, match="bare global"
+    ):  # the global itself may be shared, not used bare
+        decoded_front(shared)
+    value = decoded_front(
+        shared[: -len(crafted.global_("numpy", "dtype") + pickle.MEMOIZE) - 1] + pickle.TUPLE
+    )
+    assert value[:4] == ((48, 64), (48, 64), "k", "k") and value[4] == value[5] == np.dtype("u1")
