@@ -28,6 +28,22 @@ def teacher_copy(student: nn.Module) -> nn.Module:
     return teacher
 
 
+def compensated_groups(
+    triples: list[tuple[Tensor, Tensor, Tensor]],
+) -> list[tuple[list, list, list, list[int]]]:
+    """(w, r, theta) of each bfloat16 parameter as flat pieces of at most CHUNK elements, packed
+    in order into groups of at most CHUNK elements: (ws, rs, thetas, sizes) per group."""
+    groups, current = [], ([], [], [], [])
+    for triple in triples:
+        for w, r, theta in zip(*(t.view(-1).split(CHUNK) for t in triple), strict=True):
+            if sum(current[3]) + w.numel() > CHUNK:
+                groups.append(current)
+                current = ([], [], [], [])
+            for part, piece in zip(current, (w, r, theta, w.numel()), strict=True):
+                part.append(piece)
+    return groups + ([current] if current[3] else [])
+
+
 class EMA:
     """theta_bar <- gamma theta_bar + (1 - gamma) theta over the parameters that train, by name.
 
@@ -61,19 +77,38 @@ class EMA:
         plain = [pair for name, pair in self.pairs.items() if name not in self.residuals]
         self._lerp_targets = [target for target, _ in plain]
         self._lerp_sources = [source for _, source in plain]
+        self._groups = compensated_groups(
+            [
+                (self.pairs[name][0], residual, self.pairs[name][1])
+                for name, residual in self.residuals.items()
+            ]
+        )
+        self._scratch: tuple[Tensor, Tensor] | None = None  # two float32 buffers of CHUNK elements
 
     def update(self, decay: float) -> None:
+        """One fused lerp over the float32 parameters; over the bfloat16 ones, the compensated
+        update group by group, each group a handful of foreach ops over at most CHUNK elements
+        (float32 scratch e and tmp):
+
+            e = f32(w) + f32(r),  e = lerp(e, f32(theta), 1 - gamma),  w = bf16(e),  r = bf16(e - f32(w)).
+        """
         weight = 1.0 - decay
         with torch.no_grad():
             if self._lerp_targets:
                 torch._foreach_lerp_(self._lerp_targets, self._lerp_sources, weight)
-            for name, residual in self.residuals.items():
-                target, source = self.pairs[name]
-                chunks = (t.view(-1).split(CHUNK) for t in (target, residual, source))
-                for w, r, theta in zip(*chunks, strict=True):
-                    exact = w.float().add_(r).lerp_(theta.float(), weight)
-                    w.copy_(exact)
-                    r.copy_(exact.sub_(w))
+            for ws, rs, thetas, sizes in self._groups:
+                if self._scratch is None:
+                    self._scratch = tuple(ws[0].new_empty(CHUNK, dtype=torch.float32) for _ in range(2))
+                e, tmp = (list(buffer[: sum(sizes)].split(sizes)) for buffer in self._scratch)
+                torch._foreach_copy_(e, ws)
+                torch._foreach_copy_(tmp, rs)
+                torch._foreach_add_(e, tmp)
+                torch._foreach_copy_(tmp, thetas)
+                torch._foreach_lerp_(e, tmp, weight)
+                torch._foreach_copy_(ws, e)
+                torch._foreach_copy_(tmp, ws)
+                torch._foreach_sub_(e, tmp)
+                torch._foreach_copy_(rs, e)
 
     def trained_state(self) -> dict[str, Tensor]:
         """The teacher's trained weights by name (what the teacher does not share with the student)."""

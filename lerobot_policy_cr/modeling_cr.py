@@ -87,6 +87,17 @@ class Context:
     def next_position(self) -> Tensor:
         return self.pad.sum(dim=1, keepdim=True)
 
+    def prefix(self) -> "Context":
+        """The observation prefix alone, as `encode_prefix` returned it, in a cache of its own (what
+        is committed to it later does not reach this context). Without gradients."""
+        cache = KVCache(len(self.cache.keys))
+        for keys, values, cached_keys, cached_values in zip(
+            cache.keys, cache.values, self.cache.keys, self.cache.values, strict=True
+        ):
+            keys.append(cached_keys[0].detach())
+            values.append(cached_values[0].detach())
+        return Context(cache=cache, pad=self.pad[:, : self.prefix_length], prefix_length=self.prefix_length)
+
 
 @dataclass
 class Thoughts:
@@ -270,13 +281,24 @@ class CRModel(PI05Pytorch):
         self._append(context, self.thoughts.decode(codes), read_last=False)
 
     def act_from_codes(
-        self, images, img_masks, tokens, masks, codes: Tensor, x_t: Tensor, time: Tensor
+        self,
+        images,
+        img_masks,
+        tokens,
+        masks,
+        codes: Tensor,
+        x_t: Tensor,
+        time: Tensor,
+        prefix: Context | None = None,
     ) -> Tensor:
-        """v(o, x, x_t, t; p_psi(z)) for given codes z (B, N, d_z): this model's own prefix, the
-        codes decoded and committed, then the field (B, H, max_action_dim). Gradients reach
-        only the codes and the decode/expert path: the prefix never attends to thoughts."""
-        with torch.no_grad():
-            context, _ = self.encode_prefix(images, img_masks, tokens, masks)
+        """v(o, x, x_t, t; p_psi(z)) for given codes z (B, N, d_z): this model's own prefix (or
+        `prefix`, the same prefix another pass of these weights computed), the codes decoded and
+        committed, then the field (B, H, max_action_dim). Gradients reach only the codes and the
+        decode/expert path: the prefix never attends to thoughts."""
+        if prefix is None:
+            with torch.no_grad():
+                prefix, _ = self.encode_prefix(images, img_masks, tokens, masks)
+        context = prefix.prefix()
         self.commit_codes(context, codes)
         return self.velocity(context, x_t, time)
 
@@ -294,10 +316,11 @@ class CRModel(PI05Pytorch):
 
     def forward(
         self, images, img_masks, tokens, masks, x_t, time, num_slots
-    ) -> tuple[Tensor, Thoughts | None]:
-        """The student's training pass: prefix, thoughts (with gradients), then v_theta for x_t at t."""
+    ) -> tuple[Tensor, Thoughts | None, Context]:
+        """The student's training pass: prefix, thoughts (with gradients), then v_theta for x_t at
+        t; and the context (prefix and committed thoughts) it read."""
         context, thoughts = self.think(images, img_masks, tokens, masks, num_slots)
-        return self.velocity(context, x_t, time), thoughts
+        return self.velocity(context, x_t, time), thoughts, context
 
     @torch.no_grad()
     def sample_actions(
@@ -355,6 +378,10 @@ class CRPolicy(PI05Policy):
         self.register_buffer("rng_state", torch.Generator().manual_seed(seed).get_state())
         self.teacher: CRModel | None = None  # built by the first training forward: see `_ensure_teacher`
         self._ema: EMA | None = None
+        # The VLM frozen (train_expert_only, a frozen LM): the teacher's prefix pass would compute
+        # exactly the student's, which it then reuses (set with the teacher).
+        self._teacher_shares_prefix = False
+        self._teacher_pass = None  # teacher.act_from_codes, compiled with compile_model=true
         self._teacher_file: str | None = None
         if config.gradient_checkpointing:
             self.model.gradient_checkpointing_enable()
@@ -369,8 +396,9 @@ class CRPolicy(PI05Policy):
         student's training pass (prefix, thoughts, action expert) and its sampling (prefix,
         thoughts, every denoising step), each one graph. The compiled functions live on the
         policy, not on `model`, so the teacher (a deep copy of `model`) never runs the student's.
-        The curriculum compiles one graph per number of active slots; the last stage's is reused
-        from then on. With `gradient_checkpointing=true` π0.5's checkpointed image embedding breaks
+        The teacher's pass (`act_from_codes`) is compiled the same way when the teacher is built.
+        The curriculum compiles one graph per number of active slots and pass; the last stage's
+        are reused from then on. With `gradient_checkpointing=true` π0.5's checkpointed image embedding breaks
         the graph: transformers records the vision tower's outputs by a side effect, which
         dynamo refuses inside a checkpoint region (unavoidable here, the rest stays compiled)."""
         torch.set_float32_matmul_precision("high")
@@ -395,6 +423,13 @@ class CRPolicy(PI05Policy):
                 shared = {n: p for n, p in self.model.named_parameters() if not p.requires_grad}
                 load_teacher(ema, self._teacher_file, device, shared)
             self.teacher, self._ema = teacher, ema
+            self._teacher_pass = teacher.act_from_codes
+            if self.config.compile_model:  # as the student's pass: one graph per curriculum stage
+                self._teacher_pass = torch.compile(teacher.act_from_codes, mode=self.config.compile_mode)
+            student_vlm, teacher_vlm = (m.paligemma_with_expert.paligemma for m in (self.model, teacher))
+            self._teacher_shares_prefix = all(
+                s is t for s, t in zip(student_vlm.parameters(), teacher_vlm.parameters(), strict=True)
+            )
         return self.teacher
 
     @property
@@ -471,7 +506,9 @@ class CRPolicy(PI05Policy):
             else torch.ones_like(u_t[..., 0], dtype=torch.bool)
         )
 
-        velocity, thoughts = self._student_pass(images, img_masks, tokens, masks, x_t, time, num_slots)
+        velocity, thoughts, context = self._student_pass(
+            images, img_masks, tokens, masks, x_t, time, num_slots
+        )
         losses = {"fm": masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)}
         zero = torch.zeros_like(losses["fm"])
         if self.config.wae_enabled and thoughts is None:
@@ -485,7 +522,18 @@ class CRPolicy(PI05Policy):
             losses["verify"] = (
                 zero
                 if thoughts is None
-                else self._verify_loss(images, img_masks, tokens, masks, thoughts.code, x_t, time, u_t, valid)
+                else self._verify_loss(
+                    images,
+                    img_masks,
+                    tokens,
+                    masks,
+                    thoughts.code,
+                    x_t,
+                    time,
+                    u_t,
+                    valid,
+                    context if self._teacher_shares_prefix else None,
+                )  # fmt: skip
             )
         return losses, thoughts
 
@@ -502,11 +550,15 @@ class CRPolicy(PI05Policy):
         code = self.model.thoughts.encode(tau)
         return tau, code, self.model.thoughts.decode(code)
 
-    def _verify_loss(self, images, img_masks, tokens, masks, codes, x_t, time, u_t, valid) -> Tensor:
+    def _verify_loss(
+        self, images, img_masks, tokens, masks, codes, x_t, time, u_t, valid, prefix=None
+    ) -> Tensor:
         """L_verify (B,) = ||v_theta_bar(o, x, x_t, t; p_psi_bar(z)) - u_t||^2 over valid steps
         (`masked_velocity_loss`): the teacher acts from the student's codes z (paper, "Reusable
-        reasoning through self-verification"); its gradient reaches the student only through z."""
-        velocity = self.teacher.act_from_codes(images, img_masks, tokens, masks, codes, x_t, time)
+        reasoning through self-verification"); its gradient reaches the student only through z.
+        `prefix`: the student's context, whose prefix the teacher reuses when its VLM is the
+        student's (`_teacher_shares_prefix`)."""
+        velocity = self._teacher_pass(images, img_masks, tokens, masks, codes, x_t, time, prefix)
         return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:

@@ -76,7 +76,7 @@ def flow_matching_error(policy, batch: dict[str, Tensor], seed: int = 0) -> floa
     """The student's L_fm (`masked_velocity_loss`, mean over the batch) on a preprocessed batch,
     thinking with the curriculum's active slots as at inference; eps and t drawn from `seed`."""
     inputs, x_t, time, u_t, valid = flow_matching_inputs(policy, batch, seed)
-    velocity, _ = policy.model(*inputs, x_t, time, policy.active_thought_slots)
+    velocity, _, _ = policy.model(*inputs, x_t, time, policy.active_thought_slots)
     return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid).mean().item()
 
 

@@ -72,4 +72,7 @@ def test_compiled_training_step_equals_eager_and_stops_recompiling_at_the_last_s
         for name, grad in grads.items():
             torch.testing.assert_close(compiled_grads[name], grad, rtol=1e-4, atol=1e-6, msg=name)
         new_graphs.append(compiled_new)
-    assert new_graphs == [1, 1, 0]  # one graph per stage (no break); the last stage reuses its own
+    # one graph per stage and pass (no break): the student's at slots 0; at slots 1 the student's
+    # and the teacher's (act_from_codes, its own code object: no recompile of the student's); the
+    # last stage reuses both
+    assert new_graphs == [1, 2, 0]

@@ -241,3 +241,46 @@ def test_a_bfloat16_teacher_file_missing_a_residual_is_an_error(tmp_path):
     loaded.train()
     with pytest.raises(KeyError, match="without its EMA residual"):
         loaded(tiny_batch(loaded.config))
+
+
+def per_tensor_update(ema, decay: float) -> None:
+    """The update before it was fused (d0bb1de): a lerp per float32 tensor; per bfloat16 tensor
+    and CHUNK, e = f32(w) + r, lerp to f32(theta), w = bf16(e), r = bf16(e - w)."""
+    from lerobot_policy_cr import ema as module
+
+    with torch.no_grad():
+        for name, (target, source) in ema.pairs.items():
+            if name not in ema.residuals:
+                target.lerp_(source, 1.0 - decay)
+                continue
+            chunks = (t.view(-1).split(module.CHUNK) for t in (target, ema.residuals[name], source))
+            for w, r, theta in zip(*chunks, strict=True):
+                exact = w.float().add_(r).lerp_(theta.float(), 1.0 - decay)
+                w.copy_(exact)
+                r.copy_(exact.sub_(w))
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_the_fused_update_equals_the_per_tensor_update_to_the_bit(monkeypatch, dtype):
+    """Groups of foreach ops (several small tensors per group, large ones split over groups)
+    compute exactly what one tensor and one chunk at a time did, over three steps."""
+    from lerobot_policy_cr import ema as module
+
+    monkeypatch.setattr(module, "CHUNK", 1000)
+    fused, reference = make_policy(dtype=dtype), make_policy(dtype=dtype)
+    sizes = [sum(group[3]) for group in fused._ema._groups]
+    if dtype == "bfloat16":
+        assert max(len(group[0]) for group in fused._ema._groups) > 1 and max(sizes) <= 1000
+        assert any(p.numel() > 1000 for p, _ in fused._ema.pairs.values())
+    for step in range(3):
+        for policy in (fused, reference):
+            move_student(policy, 0.05, seed=step)
+        fused._ema.update(fused.config.ema_decay)
+        per_tensor_update(reference._ema, reference.config.ema_decay)
+        for (name, (w, _)), (_, (w_ref, _)) in zip(
+            fused._ema.pairs.items(), reference._ema.pairs.items(), strict=True
+        ):
+            assert torch.equal(w, w_ref), (step, name)
+        for name, r in fused._ema.residuals.items():
+            assert torch.equal(r, reference._ema.residuals[name]), (step, name)
+    assert any(bool(r.any()) for r in fused._ema.residuals.values()) == (dtype == "bfloat16")

@@ -506,3 +506,43 @@ def test_each_rank_draws_its_own_training_noise_from_one_shared_stream(monkeypat
         assert not torch.equal(mine, theirs)
     for mine, alone in zip(rank0, single, strict=True):
         assert torch.equal(mine, alone)
+
+
+def test_the_teacher_reuses_the_students_prefix_exactly_when_its_vlm_is_the_students():
+    """With the VLM frozen (train_expert_only) the teacher's VLM is the student's (`teacher_copy`
+    shares it), so its prefix pass would compute the student's prefix: it reuses it instead, and
+    L_verify and every gradient are those of the recomputation. A VLM that trains (full fine-tune,
+    only the vision tower frozen) is recomputed."""
+    for overrides, shares in (
+        ({"train_expert_only": True}, True),
+        ({}, False),
+        ({"freeze_vision_encoder": True}, False),
+    ):
+        policy = make_policy(**overrides)
+        policy.train()
+        policy._ensure_teacher()
+        assert policy._teacher_shares_prefix is shares, overrides
+    policy = make_policy(train_expert_only=True, latent_dim=24)
+    policy.train()
+    teacher = policy._ensure_teacher()
+    batch, stream = tiny_batch(policy.config), policy.rng_state.clone()
+    vision_calls = []
+    teacher.paligemma_with_expert.paligemma.model.vision_tower.register_forward_hook(
+        lambda *_: vision_calls.append(1)
+    )
+    results = []
+    for reuse in (True, False):
+        policy._teacher_shares_prefix = reuse
+        policy.rng_state.copy_(stream)  # the same noise, time and prior both times
+        policy.zero_grad(set_to_none=True)
+        vision_calls.clear()
+        losses, _ = policy.compute_losses(batch)
+        sum(w * losses[n] for n, w in policy.loss_weights().items()).mean().backward()
+        grads = {n: p.grad.clone() for n, p in policy.model.named_parameters() if p.grad is not None}
+        results.append(({n: loss.detach() for n, loss in losses.items()}, grads, len(vision_calls)))
+    (reused, reused_grads, reused_calls), (recomputed, grads, calls) = results
+    assert reused_calls == 0 < calls  # the teacher's prefix pass (a vision-tower call per camera) is skipped
+    assert float(recomputed["verify"].mean()) > 0
+    assert reused.keys() == recomputed.keys() and all(torch.equal(reused[n], recomputed[n]) for n in reused)
+    assert reused_grads.keys() == grads.keys() and any(n.startswith("thoughts.") for n in grads)
+    assert all(torch.equal(reused_grads[n], grads[n]) for n in grads)

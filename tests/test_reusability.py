@@ -76,7 +76,7 @@ def test_the_student_consumes_with_its_own_weights_and_a_teacherless_policy_says
     tokens, masks = policy._language(batch)
     x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * actions
     with torch.no_grad():
-        velocity, _ = policy.model(images, img_masks, tokens, masks, x_t, time, policy.active_thought_slots)
+        velocity, _, _ = policy.model(images, img_masks, tokens, masks, x_t, time, policy.active_thought_slots)
     u_t = (noise - actions)[..., : policy.config.output_features["action"].shape[0]]
     expected = (velocity[..., : u_t.shape[-1]] - u_t).pow(2).mean()
     assert by_student["student"] == pytest.approx(expected.item(), rel=1e-5)
