@@ -546,3 +546,26 @@ def test_the_teacher_reuses_the_students_prefix_exactly_when_its_vlm_is_the_stud
     assert reused.keys() == recomputed.keys() and all(torch.equal(reused[n], recomputed[n]) for n in reused)
     assert reused_grads.keys() == grads.keys() and any(n.startswith("thoughts.") for n in grads)
     assert all(torch.equal(reused_grads[n], grads[n]) for n in grads)
+
+
+def test_every_tensor_a_pass_makes_is_on_the_device_of_its_inputs():
+    """The student's training pass, the sampler and the teacher's pass on the meta device (a device
+    that is not the CPU default, as a GPU is not): a tensor made without its inputs' device would
+    land on the CPU and the pass would fail. Shapes are those of the CPU run."""
+    config = tiny_config()
+    config.device = "meta"  # after the config's own device check, which knows real devices only
+    with torch.device("meta"):
+        policy = CRPolicy(config)
+    policy.rng_state = torch.Generator().manual_seed(0).get_state()  # read on the CPU
+    batch = {k: v.to("meta") for k, v in tiny_batch(config).items()}
+    inputs = model_inputs(policy, batch)
+    x_t, time = torch.randn(2, 16, 32, device="meta"), torch.rand(2, device="meta")
+    slots = config.num_thought_slots
+    velocity, thoughts, context = policy.model(*inputs, x_t, time, slots)
+    assert velocity.device.type == thoughts.code.device.type == context.pad.device.type == "meta"
+    assert velocity.shape == (2, 16, 32) and thoughts.code.shape == (2, slots, config.latent_dim)
+    teacher = policy._ensure_teacher()
+    for prefix in (None, context):
+        assert teacher.act_from_codes(*inputs, thoughts.code, x_t, time, prefix).device.type == "meta"
+    actions, _ = policy.model.sample_actions(*inputs, noise=x_t, num_slots=slots)
+    assert actions.device.type == "meta" and actions.shape == (2, 16, 32)
