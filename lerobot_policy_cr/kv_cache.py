@@ -68,8 +68,8 @@ def gemma_pass(
     position_ids: Tensor,
     cache: KVCache,
     commit: int,
-    adarms_cond: Tensor | None = None,
-    checkpoint: bool = False,
+    adarms_cond: Tensor | None,
+    checkpoint: bool,
 ) -> Tensor:
     """New tokens embeds (B, m, D) through `gemma` (a `PiGemmaModel`: the VLM's language model or
     the action expert) at `position_ids` (B, m), with the additive mask (B, 1, m, L + m) over the

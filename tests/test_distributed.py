@@ -1,5 +1,7 @@
 """The WAE-MMD over ranks (paper, "Distributed WAE-MMD implementation"), with two gloo processes."""
 
+from datetime import timedelta
+
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -17,14 +19,19 @@ def codes_and_prior() -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def rank_loss_and_grad(rank: int, world: int, init_file: str, out_dir: str) -> None:
-    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
-    z, prior = codes_and_prior()
-    rows = slice(sum(SPLIT[:rank]), sum(SPLIT[: rank + 1]))
-    mine = z[rows].clone().requires_grad_(True)
-    loss = global_imq_mmd(mine, prior[rows], SCALES)
-    loss.backward()
-    torch.save({"loss": loss.detach(), "grad": mine.grad}, f"{out_dir}/rank{rank}.pt")
-    dist.destroy_process_group()
+    # a collective one rank misses fails in 20 s instead of gloo's 30 min
+    dist.init_process_group(
+        "gloo", init_method=f"file://{init_file}", rank=rank, world_size=world, timeout=timedelta(seconds=20)
+    )
+    try:
+        z, prior = codes_and_prior()
+        rows = slice(sum(SPLIT[:rank]), sum(SPLIT[: rank + 1]))
+        mine = z[rows].clone().requires_grad_(True)
+        loss = global_imq_mmd(mine, prior[rows], SCALES)
+        loss.backward()
+        torch.save({"loss": loss.detach(), "grad": mine.grad}, f"{out_dir}/rank{rank}.pt")
+    finally:
+        dist.destroy_process_group()
 
 
 def test_global_mmd_over_two_ranks_equals_the_mmd_of_the_concatenated_batch(tmp_path):
@@ -39,7 +46,9 @@ def test_global_mmd_over_two_ranks_equals_the_mmd_of_the_concatenated_batch(tmp_
     try:
         rank_loss_and_grad(0, *args)
     finally:
-        other.join(timeout=120)
+        other.join(timeout=60)
+        if other.is_alive():
+            other.kill()
     assert other.exitcode == 0
     z, prior = codes_and_prior()
     z.requires_grad_(True)

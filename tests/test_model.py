@@ -569,3 +569,18 @@ def test_every_tensor_a_pass_makes_is_on_the_device_of_its_inputs():
         assert teacher.act_from_codes(*inputs, thoughts.code, x_t, time, prefix).device.type == "meta"
     actions, _ = policy.model.sample_actions(*inputs, noise=x_t, num_slots=slots)
     assert actions.device.type == "meta" and actions.shape == (2, 16, 32)
+
+
+def test_a_query_riding_with_the_prefix_reads_what_a_pass_of_its_own_reads():
+    """Sampling reads slot 1 in the prefix pass; training reads it in a pass of its own after the
+    prefix (`think`). Both give the query's final hidden state (B, 1, D), and the prefix pass
+    without a query reads nothing."""
+    model, inputs, _, _ = expert_inputs()
+    query = model.thoughts.slot_queries[:1, None].expand(2, 1, -1)
+    with torch.no_grad():
+        context, nothing = model.encode_prefix(*inputs)
+        separate = model._append(context, query, read_last=True)
+        _, riding = model.encode_prefix(*inputs, query)
+    assert nothing is None
+    assert riding.shape == separate.shape == (2, 1, query.shape[-1])
+    assert torch.allclose(riding, separate, atol=1e-5)
