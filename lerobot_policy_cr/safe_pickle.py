@@ -49,7 +49,7 @@ MAX_DEPTH = 10
 PROTOCOLS = (4, 5)
 NUMERIC_DTYPES = {"b1", "u1", "u2", "u4", "u8", "i1", "i2", "i4", "i8", "f2", "f4", "f8"}
 OPCODES = {
-    *("PROTO", "FRAME", "STOP", "MARK", "MEMOIZE", "BINPUT", "LONG_BINPUT", "BINGET", "LONG_BINGET"),
+    *("PROTO", "FRAME", "STOP", "MARK", "MEMOIZE", "BINGET", "LONG_BINGET"),
     *("NONE", "NEWTRUE", "NEWFALSE", "BININT", "BININT1", "BININT2", "LONG1", "BINFLOAT"),
     *("SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "SHORT_BINBYTES", "BINBYTES", "BINBYTES8"),
     *("BYTEARRAY8", "EMPTY_TUPLE", "TUPLE1", "TUPLE2", "TUPLE3", "TUPLE", "EMPTY_LIST", "APPEND"),
@@ -150,9 +150,9 @@ class Decoder:
             )
         return value
 
-    def store(self, index: int) -> None:
-        if index != len(self.memo) or not self.stack:
-            raise Refused("a memo store out of order")
+    def store(self) -> None:
+        if not self.stack:
+            raise Refused("a memo store of nothing")
         self.memo.append(self.stack[-1])
 
     def add_items(self, container, items: list, keyed: bool) -> None:
@@ -185,9 +185,7 @@ class Decoder:
         elif name == "MARK":
             self.marks.append(len(stack))
         elif name == "MEMOIZE":
-            self.store(len(self.memo))
-        elif name in ("BINPUT", "LONG_BINPUT"):
-            self.store(arg)
+            self.store()
         elif name in ("BINGET", "LONG_BINGET"):
             stack.append(self.fetch(arg))
         elif name in CONSTANTS:
@@ -308,8 +306,7 @@ def dtype_of(call) -> np.dtype:
         and exactly(state[:1] + state[2:], (3, None, None, None, -1, -1, 0))
     ):
         raise Refused(f"a numpy dtype other than bool, int, uint or float ({sorted(NUMERIC_DTYPES)})")
-    dtype = np.dtype(code)
-    return dtype if state[1] in "|=" else dtype.newbyteorder(state[1])
+    return np.dtype(code).newbyteorder(state[1])  # '|' (one byte) and '=' leave it as it is
 
 
 def array_from(raw, dtype, shape, order: str) -> np.ndarray:

@@ -254,7 +254,7 @@ BREACHES = {
     "dtype list state": (crafted.dtype(BAD_ARGS, pickle.EMPTY_LIST), "dtype other than"),
     "dtype NEWOBJ": (crafted.dtype(op=pickle.NEWOBJ), "dtype other than"),
     "dtype unbuilt": (crafted.scalar(tup(crafted.global_("numpy", "dtype") + BAD_ARGS + pickle.REDUCE, b(b"\x07"))), "dtype other than"),
-    "dtype a str": (crafted.scalar(tup(s("u1"), b(b"\x07"))), "where a numpy dtype belongs"),
+    "dtype a str": (crafted.scalar(tup(s("u1"), b(b"\x07"))), "a str of 2 where a numpy dtype belongs"),
     "dtype a scalar": (crafted.scalar(tup(crafted.scalar(), b(b"\x07"))), "where a numpy dtype belongs"),
     "dtype alone": (crafted.dtype(), "expected"),  # a bare dtype where an array belongs is fine to build...
     # protocol 4 arrays
@@ -294,13 +294,12 @@ BREACHES = {
     "scalar NEWOBJ": (crafted.scalar(op=pickle.NEWOBJ), "scalar(dtype, bytes)"),
     "ndarray called": (crafted.global_("numpy", "ndarray") + tup(tup(i(2))) + pickle.REDUCE, "numpy.ndarray called"),
     # values
-    "bytes value": (b(b"x"), "outside an array"),
+    "bytes value": (b(b"x"), "a bytes of 1 outside an array"),
     "bare global": (crafted.global_("numpy", "dtype"), "bare global"),
     "int over 64 bits": (pickle.LONG1 + bytes([9]) + (2**63).to_bytes(9, "little", signed=True), "over 64 bits"),
     "int under 64 bits": (pickle.LONG1 + bytes([9]) + (-(2**63) - 1).to_bytes(9, "little", signed=True), "over 64 bits"),
     # the stack machine
     "memo never stored": (crafted.get(3), "never stored"),
-    "memo out of order": (N + pickle.BINPUT + bytes([2]), "memo store out of order"),
     "memo of a dict": (pickle.EMPTY_DICT + pickle.MEMOIZE + pickle.POP + crafted.get(0) if False else tup(pickle.EMPTY_DICT + pickle.MEMOIZE, crafted.get(0)), "memo reference to a dict"),
     "memo of a list": (tup(pickle.EMPTY_LIST + pickle.MEMOIZE, crafted.get(0)), "memo reference to a list"),
     "memo of a nested tuple": (tup(tup(tup(i(1))) + pickle.MEMOIZE, crafted.get(0)), "memo reference to a tuple of 1"),
@@ -317,7 +316,8 @@ BREACHES = {
     "SETITEM on a str": (s("x") + s("k") + N + pickle.SETITEM, "SETITEM(S) on a str"),
     "SETITEMS of three": (pickle.EMPTY_DICT + pickle.MARK + s("k") + N + s("j") + pickle.SETITEMS, "SETITEM(S) on a dict"),
     "key repeated": (pickle.EMPTY_DICT + pickle.MARK + s("k") + N + s("k") + N + pickle.SETITEMS, "repeated (1 characters)"),
-    "int key": (pickle.EMPTY_DICT + i(1) + N + pickle.SETITEM, "key that is a int"),
+    "int key": (pickle.EMPTY_DICT + i(1) + N + pickle.SETITEM, "key that is a int: keys"),
+    "depth kept over APPENDs": (pickle.EMPTY_LIST + pickle.EMPTY_LIST * 8 + pickle.APPEND * 8 + N + pickle.APPEND, "nested deeper"),
     "GLOBAL opcode": (pickle.GLOBAL + b"numpy\ndtype\n", "the opcode GLOBAL"),
     "DUP opcode": (N + pickle.DUP + pickle.TUPLE2, "the opcode DUP"),
 }  # fmt: skip
@@ -343,7 +343,10 @@ def test_each_rule_of_the_decoder_refuses_its_breach(name):
         (b"\x80\x04N" + pickle.TUPLE2 + b".", "needs more values"),
         (b"\x80\x04N(N" + pickle.TUPLE2 + b"t.", "needs more values"),
         (b"\x80\x04(N" + pickle.APPEND + b"t.", "did not push"),
-        (b"\x80\x04" + pickle.BINPUT + b"\x00.", "memo store out of order"),
+        (b"\x80\x04" + pickle.MEMOIZE + b"N.", "memo store of nothing"),
+        (b"\x80\x04N" + pickle.BINPUT + b"\x00.", "the opcode BINPUT"),
+        (b"\x80\x04N\x94" + pickle.BINGET + b"\x01.", "never stored"),
+        (b"\x80\x04](N" + pickle.APPEND + b"t.", "did not push"),
         (b"\x80\x04NN.", "other than one value"),
         (b"\x80\x04(N.", "other than one value"),
         (pickle.dumps([1, 2]), "expected a pickled TimedObservation, got a list of 2"),
@@ -358,6 +361,9 @@ def test_each_rule_of_the_decoder_refuses_its_breach(name):
         "TUPLE2 over a MARK",
         "APPEND on nothing",
         "memo store of nothing",
+        "BINPUT",
+        "memo one past its end",
+        "APPEND onto the list under a MARK",
         "two values",
         "open MARK",
         "a list",
@@ -407,6 +413,7 @@ def test_the_opcode_and_depth_limits_are_where_the_decoder_says():
         return True
 
     deepest = max(n for n in range(1, 20) if decodes(nested(n)))
+    assert deepest == safe_pickle.MAX_DEPTH - 2  # the observation's dict and its TimedObservation
     assert max_depth(nested(deepest)) == safe_pickle.MAX_DEPTH
     assert safe_pickle.loads(nested(deepest), TimedObservation).observation == eval(
         "[" * deepest + "]" * deepest
