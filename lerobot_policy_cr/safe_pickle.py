@@ -229,22 +229,23 @@ class Decoder:
 
 def decode(data: bytes):
     """The plain value (atoms, containers, `Global`s and `Call`s) that `data` pickles."""
-    decoder, opcode, position = Decoder(), None, -1
+    decoder = Decoder()
     try:
-        for count, (opcode, arg, position) in enumerate(pickletools.genops(data)):
+        for count, (opcode, arg, position) in enumerate(
+            pickletools.genops(data)
+        ):  # it ends at STOP or raises
             if count == MAX_OPCODES:
                 raise Refused(f"over {MAX_OPCODES} opcodes: real messages have a few hundred")
             if opcode.name not in OPCODES:
                 raise Refused(f"the opcode {opcode.name}: not one LeRobot's robot client sends")
-            if opcode.name == "STOP":
-                break
-            decoder.step(opcode.name, arg)
+            if opcode.name == "STOP" and position + 1 != len(data):
+                raise Refused(f"{len(data) - position - 1} bytes after the pickle's STOP opcode")
+            if opcode.name != "STOP":
+                decoder.step(opcode.name, arg)
     except Refused:
         raise
     except Exception as error:  # noqa: BLE001  genops on bytes from a client: truncated, malformed
         raise Refused(f"a malformed pickle ({type(error).__name__})") from None
-    if opcode is None or opcode.name != "STOP" or position + 1 != len(data):
-        raise Refused("a pickle that does not end at its STOP opcode")
     if len(decoder.stack) != 1 or decoder.marks:
         raise Refused("a pickle that leaves other than one value")
     return decoder.stack[0]

@@ -127,7 +127,7 @@ def attacks():
         "nesting": (crafted.observation(pickle.EMPTY_LIST * 12 + pickle.APPEND * 11), "nested deeper"),
         "protocol 2": (pickle.dumps(TimedObservation(0.0, 0, {}), protocol=2), "protocol 2"),
         "truncated": (pickle.dumps(TimedObservation(0.0, 0, {}))[:-7], "malformed"),
-        "after STOP": (pickle.dumps(TimedObservation(0.0, 0, {})) + b"N.", "does not end at its STOP"),
+        "after STOP": (pickle.dumps(TimedObservation(0.0, 0, {})) + b"N.", "2 bytes after the pickle's STOP opcode"),
         "too many opcodes": (
             crafted.observation(pickle.EMPTY_LIST + pickle.MARK + pickle.NONE * safe_pickle.MAX_OPCODES + pickle.APPENDS),
             "opcodes",
@@ -191,6 +191,10 @@ def decoded_front(value: bytes):
 
 T, F, N = pickle.NEWTRUE, pickle.NEWFALSE, pickle.NONE
 i, s, b, tup = crafted.integer, crafted.text, crafted.data, crafted.tuple_of
+
+
+def long(value: int) -> bytes:
+    return pickle.LONG1 + bytes([8]) + value.to_bytes(8, "little", signed=True)
 
 
 def dtype_state(order: str = "|", *rest: bytes) -> bytes:
@@ -274,6 +278,8 @@ BREACHES = {
     "array list shape": (crafted.array(shape=pickle.EMPTY_LIST + pickle.MARK + i(6) + pickle.APPENDS), "shape that is a list"),
     "array negative": (crafted.array(shape=tup(i(-2), i(-3))), "shape that is a tuple of 2"),
     "array bool dim": (crafted.array(shape=tup(T, i(6))), "shape that is a tuple of 2"),
+    "array numpy cannot shape": (crafted.array(shape=tup(long(2**62), long(2**62), i(0)), raw=b(b"")), "a value numpy or the message type refused (ValueError)"),
+    "REDUCE args too deep": (crafted.global_("numpy", "dtype") + tup(pickle.EMPTY_LIST * 9 + pickle.APPEND * 8) + pickle.REDUCE, "nested deeper"),
     "array 9 dims": (crafted.array(shape=tup(*[i(1)] * 9), raw=b(b"\x05")), "shape that is a tuple of 9"),
     "array f4 short": (crafted.array(dtype_=f4("<"), raw=b(bytes(6))), "claims 6 items of 4 bytes"),
     # protocol 5 arrays
