@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from lerobot_policy_cr.losses import (
+    global_imq_mmd,
     imq_kernel,
     imq_mmd,
     masked_velocity_loss,
@@ -52,3 +53,17 @@ def test_reconstruction_loss_hand_value_with_nonzero_thoughts():
     tau_hat = torch.tensor([[[0.5, 2.0], [1.0, 1.0]]])
     # squared errors 0.25, 0, 4, 4: mean 8.25 / 4
     assert reconstruction_loss(tau, tau_hat).item() == pytest.approx(8.25 / 4)
+
+
+def test_the_global_mmd_in_one_process_is_the_batch_mmd_and_zero_for_one_code():
+    """Without a process group: the MMD of the batch from two codes on, and 0 (with a zero
+    gradient) for a batch of one, which has no pair to compare."""
+    scales = (0.1, 1.0, 10.0)
+    generator = torch.Generator().manual_seed(0)
+    z, prior = torch.randn(2, 3, generator=generator), torch.randn(2, 3, generator=generator)
+    assert torch.equal(global_imq_mmd(z, prior, scales), imq_mmd(z, prior, scales))
+    assert float(imq_mmd(z, prior, scales)) != 0.0
+    one = torch.randn(1, 3, generator=generator).requires_grad_(True)
+    loss = global_imq_mmd(one, prior[:1], scales)
+    loss.backward()
+    assert float(loss) == 0.0 and torch.equal(one.grad, torch.zeros_like(one))
