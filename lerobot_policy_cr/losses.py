@@ -102,7 +102,8 @@ def global_imq_mmd(z: Tensor, prior: Tensor, scales: tuple[float, ...]) -> Tenso
 
     Each rank brings its codes z and as many prior samples (n, d_z) ~ N(0, I); codes and
     samples of all ranks are gathered before the kernel sums, so the loss is that of the
-    concatenated batch. Returns a scalar, the same on every rank (0 for a global batch of 1).
+    concatenated batch. Returns a scalar, the same on every rank (0 for a batch of 1 in one
+    process; over ranks every rank brings a code, so the global batch has at least two).
 
     Gradient: the gathered copies carry no autograd, so on each rank only its own rows of the
     global batch do; d MMD / d z_i is still the global one (the other rows enter as constants).
@@ -114,8 +115,6 @@ def global_imq_mmd(z: Tensor, prior: Tensor, scales: tuple[float, ...]) -> Tenso
         return imq_mmd(z, prior, scales) if z.shape[0] >= 2 else z.sum() * 0.0
     both, mine = gather_from_all_ranks(torch.cat([z, prior], dim=-1))
     codes = torch.cat([both[: mine.start, : z.shape[1]], z, both[mine.stop :, : z.shape[1]]])
-    if codes.shape[0] < 2:
-        return z.sum() * 0.0
     mmd = imq_mmd(codes, both[:, z.shape[1] :], scales)
     world = dist.get_world_size()
     return world * mmd - (world - 1) * mmd.detach()

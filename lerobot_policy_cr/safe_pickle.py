@@ -126,7 +126,7 @@ class Decoder:
         items, self.stack[start:] = self.stack[start:], []
         return items
 
-    def pop(self, count: int = 1) -> list:
+    def pop(self, count: int) -> list:
         if len(self.stack) - (self.marks[-1] if self.marks else 0) < count:
             raise Refused("an opcode needs more values than the stream pushed")
         items, self.stack[-count:] = self.stack[-count:], []

@@ -377,7 +377,7 @@ def test_each_rule_of_the_decoder_refuses_its_breach(name):
     ],
 )
 def test_whole_messages_that_are_not_one_genuine_pickle_are_refused(data, refusal):
-    with pytest.raises(safe_pickle.Refused, match=re.escape(refusal)):
+    with pytest.raises(safe_pickle.Refused, match=rf"(?<![0-9]){re.escape(refusal)}"):
         safe_pickle.loads(data, TimedObservation)
 
 
