@@ -67,3 +67,17 @@ def test_the_global_mmd_in_one_process_is_the_batch_mmd_and_zero_for_one_code():
     loss = global_imq_mmd(one, prior[:1], scales)
     loss.backward()
     assert float(loss) == 0.0 and torch.equal(one.grad, torch.zeros_like(one))
+
+
+def test_imq_kernel_scale_grows_with_the_latent_dimension():
+    """C_s = s * 2 * d_z: at d_z = 2, x = (0, 0), y = (1, 1) (squared distance 2) and s = 1,
+    k = 4 / (4 + 2)."""
+    x, y = torch.zeros(1, 2), torch.ones(1, 2)
+    assert torch.allclose(imq_kernel(x, y, (1.0,)), torch.tensor([[4.0 / 6.0]]))
+    assert torch.allclose(imq_kernel(x, y, (0.5, 2.0)), torch.tensor([[2.0 / 4.0 + 8.0 / 10.0]]))
+
+
+@pytest.mark.parametrize(("codes", "samples"), [(1, 1), (3, 2), (2, 3)])
+def test_imq_mmd_refuses_fewer_than_two_codes_or_unequal_counts(codes, samples):
+    with pytest.raises(ValueError, match=f"got {codes} and {samples}"):
+        imq_mmd(torch.zeros(codes, 4), torch.zeros(samples, 4), (1.0,))
