@@ -19,10 +19,10 @@ ONE_CAMERA = {
 }
 
 
-def eager_and_compiled(**overrides) -> tuple[CRPolicy, CRPolicy]:
+def eager_and_compiled(mode: str = "default", **overrides) -> tuple[CRPolicy, CRPolicy]:
     settings = {"input_features": ONE_CAMERA, "num_inference_steps": 2, "num_thought_slots": 1} | overrides
     eager = CRPolicy(tiny_config(**settings))
-    compiled = CRPolicy(tiny_config(**settings, compile_model=True, compile_mode="default"))
+    compiled = CRPolicy(tiny_config(**settings, compile_model=True, compile_mode=mode))
     compiled.load_state_dict(eager.state_dict())
     return eager, compiled
 
@@ -31,9 +31,11 @@ def graphs() -> int:
     return counters["stats"]["unique_graphs"]
 
 
-def test_compiled_sampling_equals_eager_and_compiles_once():
+@pytest.mark.parametrize("mode", ["default", "max-autotune-no-cudagraphs"])
+def test_compiled_sampling_equals_eager_and_compiles_once(mode):
+    """Under LeRobot's default mode less its CUDA graphs too (what max-autotune is on a CPU)."""
     torch._dynamo.reset()
-    eager, compiled = eager_and_compiled(n_action_steps=4)
+    eager, compiled = eager_and_compiled(mode, n_action_steps=4)
     eager.training_step.fill_(10**6)  # a trained checkpoint: the curriculum's last stage
     compiled.training_step.fill_(10**6)
     before = graphs()
