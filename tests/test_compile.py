@@ -78,3 +78,26 @@ def test_compiled_training_step_equals_eager_and_stops_recompiling_at_the_last_s
     # and the teacher's (act_from_codes, its own code object: no recompile of the student's); the
     # last stage reuses both
     assert new_graphs == [1, 2, 0]
+
+
+def test_a_training_step_under_max_autotune_without_cuda_graphs_equals_eager():
+    """The student's and the teacher's compiled passes under LeRobot's default mode less its CUDA
+    graphs, at the curriculum's last stage: two graphs (no break), the eager loss and gradients."""
+    torch._dynamo.reset()
+    eager, compiled = eager_and_compiled("max-autotune-no-cudagraphs", thought_curriculum_steps=(0, 0))
+    batch = tiny_batch(eager.config, batch_size=2, seed=0)
+    results = []
+    for policy in (eager, compiled):
+        policy.train()
+        before = graphs()
+        loss, info = policy.forward(batch)
+        loss.backward()
+        grads = {n: p.grad for n, p in policy.model.named_parameters() if p.grad is not None}
+        results.append((loss, info, grads, graphs() - before))
+    (loss, info, grads, _), (compiled_loss, compiled_info, compiled_grads, new_graphs) = results
+    assert compiled_info["active_slots"] == info["active_slots"] == 1 and info["verify"] > 0
+    torch.testing.assert_close(compiled_loss, loss, rtol=1e-5, atol=1e-6)
+    assert compiled_grads.keys() == grads.keys()
+    for name, grad in grads.items():
+        torch.testing.assert_close(compiled_grads[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+    assert new_graphs == 2  # the student's pass and the teacher's
