@@ -33,12 +33,13 @@ def compensated_groups(
 ) -> list[tuple[list, list, list, list[int]]]:
     """(w, r, theta) of each bfloat16 parameter as flat pieces of at most CHUNK elements, packed
     in order into groups of at most CHUNK elements: (ws, rs, thetas, sizes) per group."""
-    groups, current = [], ([], [], [], [])
+    groups, current, filled = [], ([], [], [], []), 0
     for triple in triples:
         for w, r, theta in zip(*(t.view(-1).split(CHUNK) for t in triple), strict=True):
-            if sum(current[3]) + w.numel() > CHUNK:
+            if filled + w.numel() > CHUNK:
                 groups.append(current)
-                current = ([], [], [], [])
+                current, filled = ([], [], [], []), 0
+            filled += w.numel()
             for part, piece in zip(current, (w, r, theta, w.numel()), strict=True):
                 part.append(piece)
     return groups + ([current] if current[3] else [])
@@ -83,7 +84,7 @@ class EMA:
                 for name, residual in self.residuals.items()
             ]
         )
-        self._scratch: tuple[Tensor, Tensor] | None = None  # two float32 buffers of CHUNK elements
+        self._scratch: list | None = None  # two float32 buffers of CHUNK elements, viewed per group
 
     def update(self, decay: float) -> None:
         """One fused lerp over the float32 parameters; over the bfloat16 ones, the compensated
@@ -96,10 +97,12 @@ class EMA:
         with torch.no_grad():
             if self._lerp_targets:
                 torch._foreach_lerp_(self._lerp_targets, self._lerp_sources, weight)
-            for ws, rs, thetas, sizes in self._groups:
-                if self._scratch is None:
-                    self._scratch = tuple(ws[0].new_empty(CHUNK, dtype=torch.float32) for _ in range(2))
-                e, tmp = (list(buffer[: sum(sizes)].split(sizes)) for buffer in self._scratch)
+            if self._groups and self._scratch is None:
+                buffers = [self._groups[0][0][0].new_empty(CHUNK, dtype=torch.float32) for _ in range(2)]
+                self._scratch = [  # per group, its float32 views (e, tmp) of the two buffers
+                    tuple(list(b[: sum(sizes)].split(sizes)) for b in buffers) for *_, sizes in self._groups
+                ]
+            for (ws, rs, thetas, _), (e, tmp) in zip(self._groups, self._scratch or (), strict=True):
                 torch._foreach_copy_(e, ws)
                 torch._foreach_copy_(tmp, rs)
                 torch._foreach_add_(e, tmp)
