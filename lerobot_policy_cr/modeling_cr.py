@@ -54,13 +54,40 @@ def action_block_starts(horizon: int, chunk_len: int, chunk_causal: bool) -> Ten
     return starts
 
 
-def suffix_attention_mask(context_pad: Tensor, suffix_pad: Tensor, suffix_att: Tensor) -> Tensor:
+def suffix_block_mask(horizon: int, chunk_len: int, chunk_causal: bool) -> Tensor:
+    """(H, H) bool: which action tokens each action token sees, `make_att_2d_masks` of the block
+    starts. π0.5's suffix is never padded (`embed_suffix`'s pad mask is all True; `action_is_pad`
+    masks the loss), so this is built once per model, outside any compiled graph: inductor
+    miscompiles `make_att_2d_masks`'s cumsums on CUDA (huggingface/lerobot#4178)."""
+    starts = action_block_starts(horizon, chunk_len, chunk_causal)
+    return make_att_2d_masks(torch.ones(1, horizon, dtype=torch.bool), starts[None])[0]
+
+
+def suffix_attention_mask(context_pad: Tensor, suffix_mask: Tensor) -> Tensor:
     """(B, H, L + H) bool: action token h may see every valid context entry and the suffix
-    tokens allowed by the block structure of `suffix_att`. The context (prefix and committed
-    thoughts, `context_pad` (B, L)) never sees the actions: it is already in the cache."""
-    horizon = suffix_pad.shape[1]
+    tokens allowed by `suffix_mask` (H, H). The context (prefix and committed thoughts,
+    `context_pad` (B, L)) never sees the actions: it is already in the cache."""
+    batch, horizon = context_pad.shape[0], suffix_mask.shape[0]
     to_context = context_pad[:, None, :].expand(-1, horizon, -1)
-    return torch.cat([to_context, make_att_2d_masks(suffix_pad, suffix_att)], dim=2)
+    return torch.cat([to_context, suffix_mask.expand(batch, -1, -1)], dim=2)
+
+
+def prefix_attention_mask(pad: Tensor, length: int) -> Tensor:
+    """(B, L', L') bool over the tokens of a prefix pass, `pad` (B, L'): the first `length` (the
+    observation prefix) are π0.5's one bidirectional block (`embed_prefix`'s att_masks are all
+    0), each later token (a slot query) a block of its own that sees the valid prefix and itself.
+    What `make_att_2d_masks` gives for those blocks, without its cumsums (see `suffix_block_mask`)."""
+    index = torch.arange(pad.shape[1], device=pad.device)
+    blocks = (index[None, :] < length) | (index[None, :] <= index[:, None])
+    return blocks & pad[:, None, :] & pad[:, :, None]
+
+
+def append_attention_mask(context_pad: Tensor, count: int) -> Tensor:
+    """(B, m, L + m) bool for m = `count` tokens appended after the context, each its own block:
+    token j sees the valid context, the new tokens before it and itself."""
+    causal = torch.ones(count, count, dtype=torch.bool, device=context_pad.device).tril()
+    to_context = context_pad[:, None, :].expand(-1, count, -1)
+    return torch.cat([to_context, causal.expand(context_pad.shape[0], -1, -1)], dim=2)
 
 
 @dataclass
@@ -149,8 +176,8 @@ class CRModel(PI05Pytorch):
                 near_identity=config.wae_near_identity_init,
             )
         self.register_buffer(
-            "_suffix_block_starts",
-            action_block_starts(config.chunk_size, config.action_chunk_len, config.use_chunk_causal_mask),
+            "_suffix_mask",
+            suffix_block_mask(config.chunk_size, config.action_chunk_len, config.use_chunk_causal_mask),
             persistent=False,
         )
 
@@ -167,12 +194,6 @@ class CRModel(PI05Pytorch):
     @property
     def expert(self):
         return self.paligemma_with_expert.gemma_expert.model
-
-    def embed_suffix(self, noisy_actions, timestep):
-        """π0.5's suffix embedding with the chunk-causal block structure."""
-        embs, pad_masks, _, adarms_cond = super().embed_suffix(noisy_actions, timestep)
-        att_masks = self._suffix_block_starts[None, :].expand(embs.shape[0], -1)
-        return embs, pad_masks, att_masks, adarms_cond
 
     def gemma_pass(
         self,
@@ -203,17 +224,13 @@ class CRModel(PI05Pytorch):
         """Images and language through the VLM once; the prefix is bidirectional and never sees
         thoughts. A slot query (B, 1, D) may ride along as a read: it sees the whole prefix, is
         left out of the cache, and its final hidden state (B, 1, D) is returned."""
-        embs, pad, att = self.embed_prefix(images, img_masks, tokens, masks)
+        embs, pad, _ = self.embed_prefix(images, img_masks, tokens, masks)
         length = pad.shape[1]
         if query is not None:
-            ones = torch.ones_like(pad[:, :1])
-            embs, pad, att = (
-                torch.cat([embs, query.to(embs.dtype)], 1),
-                torch.cat([pad, ones], 1),
-                torch.cat([att, ones], 1),
-            )
+            embs = torch.cat([embs, query.to(embs.dtype)], 1)
+            pad = torch.cat([pad, torch.ones_like(pad[:, :1])], 1)
         cache = KVCache(len(self.vlm.layers))
-        mask, positions = make_att_2d_masks(pad, att), torch.cumsum(pad, dim=1) - 1
+        mask, positions = prefix_attention_mask(pad, length), torch.cumsum(pad, dim=1) - 1
         hidden = self.gemma_pass(self.vlm, embs, mask, positions, cache, commit=length)
         context = Context(cache=cache, pad=pad[:, :length], prefix_length=length)
         return context, None if query is None else hidden[:, -1:]
@@ -224,14 +241,11 @@ class CRModel(PI05Pytorch):
         committed to the cache, except the last with read_last=True (a slot query, which only
         reads). Returns their final hidden states (B, m, D)."""
         batch, count = embeds.shape[:2]
-        new = torch.ones(batch, count, dtype=torch.bool, device=embeds.device)
-        mask = torch.cat(
-            [context.pad[:, None, :].expand(-1, count, -1), make_att_2d_masks(new, new.long())], dim=2
-        )
+        mask = append_attention_mask(context.pad, count)
         positions = context.next_position + torch.arange(count, device=embeds.device)
         kept = count - int(read_last)
         hidden = self.gemma_pass(self.vlm, embeds, mask, positions, context.cache, commit=kept)
-        context.pad = torch.cat([context.pad, new[:, :kept]], dim=1)
+        context.pad = torch.cat([context.pad, context.pad.new_ones(batch, kept)], dim=1)
         return hidden
 
     def think(self, images, img_masks, tokens, masks, num_slots: int) -> tuple[Context, Thoughts | None]:
@@ -305,10 +319,11 @@ class CRModel(PI05Pytorch):
     def velocity(self, context: Context, x_t: Tensor, time: Tensor) -> Tensor:
         """v(o, x, x_t, t; tau_hat): the action expert over the cached context, (B, H, max_action_dim);
         over the committed thoughts only with `expert_reads_prefix=false`."""
-        suffix_embs, suffix_pad, suffix_att, adarms_cond = self.embed_suffix(x_t, time)
+        suffix_embs, _, _, adarms_cond = self.embed_suffix(x_t, time)
         seen = context.pad if self.config.expert_reads_prefix else context.thoughts_only()
-        mask = suffix_attention_mask(seen, suffix_pad, suffix_att)
-        position_ids = context.next_position + torch.cumsum(suffix_pad, dim=1) - 1
+        mask = suffix_attention_mask(seen, self._suffix_mask)
+        horizon = self._suffix_mask.shape[0]
+        position_ids = context.next_position + torch.arange(horizon, device=x_t.device)
         suffix_out = self.gemma_pass(
             self.expert, suffix_embs, mask, position_ids, context.cache, commit=0, adarms_cond=adarms_cond
         )
@@ -583,10 +598,15 @@ class CRPolicy(PI05Policy):
         self.eval()
         images, img_masks = self._preprocess_images(batch)
         tokens, masks = self._language(batch)
+        if self.config.compile_model:  # max-autotune on CUDA replays CUDA graphs: a new step each call
+            torch.compiler.cudagraph_mark_step_begin()
         actions, thoughts = self._sample_actions(
             images, img_masks, tokens, masks, num_slots=self.active_thought_slots, **kwargs
         )
-        self.latest_latent_codes = None if thoughts is None else thoughts.code.detach()
+        codes = None if thoughts is None else thoughts.code
+        if self.config.compile_model:  # the next replay overwrites these; the queue and RTC keep them
+            actions, codes = actions.clone(), None if codes is None else codes.clone()
+        self.latest_latent_codes = codes
         if self.config.latent_codes_file and thoughts is not None:
             self._append_latent_codes()
         return actions[:, :, : self.config.output_features[ACTION].shape[0]]

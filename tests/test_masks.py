@@ -1,13 +1,24 @@
-import torch
+"""The attention masks, against hand-written ones; and what the compiled passes hold of them."""
 
-from lerobot_policy_cr.modeling_cr import action_block_starts, suffix_attention_mask
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.common.vla_utils import make_att_2d_masks
+from tiny import IMAGE, tiny_batch, tiny_config
+
+from lerobot_policy_cr.modeling_cr import (
+    CRPolicy,
+    action_block_starts,
+    append_attention_mask,
+    prefix_attention_mask,
+    suffix_attention_mask,
+    suffix_block_mask,
+)
 
 
 def test_chunk_causal_mask_h8_c2():
-    starts = action_block_starts(8, 2, chunk_causal=True)
-    assert starts.tolist() == [1, 0, 1, 0, 1, 0, 1, 0]
+    assert action_block_starts(8, 2, chunk_causal=True).tolist() == [1, 0, 1, 0, 1, 0, 1, 0]
     context_pad = torch.tensor([[True, True, False, True]])  # prefix token 2 is padding
-    mask = suffix_attention_mask(context_pad, torch.ones(1, 8, dtype=torch.bool), starts[None])
+    mask = suffix_attention_mask(context_pad, suffix_block_mask(8, 2, chunk_causal=True))
     c = [1, 1, 0, 1]
     expected = torch.tensor(
         [
@@ -26,9 +37,64 @@ def test_chunk_causal_mask_h8_c2():
 
 
 def test_no_chunk_mask_is_one_block():
-    starts = action_block_starts(8, 2, chunk_causal=False)
-    assert starts.tolist() == [1, 0, 0, 0, 0, 0, 0, 0]
+    assert action_block_starts(8, 2, chunk_causal=False).tolist() == [1, 0, 0, 0, 0, 0, 0, 0]
     context_pad = torch.tensor([[True, False, True]])
-    mask = suffix_attention_mask(context_pad, torch.ones(1, 8, dtype=torch.bool), starts[None])
+    mask = suffix_attention_mask(context_pad, suffix_block_mask(8, 2, chunk_causal=False))
     expected = torch.tensor([[1, 0, 1] + [1] * 8] * 8, dtype=torch.bool)
     assert torch.equal(mask[0], expected)
+
+
+def test_prefix_mask_is_one_bidirectional_block_that_a_slot_query_reads():
+    """Prefix of 4 (token 2 padding) and one query: the prefix never sees the query."""
+    pad = torch.tensor([[True, True, False, True, True]])
+    expected = torch.tensor(
+        [
+            [1, 1, 0, 1, 0],
+            [1, 1, 0, 1, 0],
+            [0, 0, 0, 0, 0],
+            [1, 1, 0, 1, 0],
+            [1, 1, 0, 1, 1],
+        ],
+        dtype=torch.bool,
+    )
+    assert torch.equal(prefix_attention_mask(pad, 4)[0], expected)
+    assert torch.equal(prefix_attention_mask(pad[:, :4], 4)[0], expected[:4, :4])
+    att = torch.tensor([[0, 0, 0, 0, 1]])  # what make_att_2d_masks builds from att_masks
+    assert torch.equal(prefix_attention_mask(pad, 4), make_att_2d_masks(pad, att))
+
+
+def test_appended_tokens_are_causal_after_the_valid_context():
+    context_pad = torch.tensor([[True, False, True]])
+    expected = torch.tensor([[1, 0, 1, 1, 0, 0], [1, 0, 1, 1, 1, 0], [1, 0, 1, 1, 1, 1]], dtype=torch.bool)
+    assert torch.equal(append_attention_mask(context_pad, 3)[0], expected)
+
+
+def test_the_compiled_passes_build_no_mask_from_a_cumsum():
+    """Inductor miscompiles `make_att_2d_masks`'s cumsums on CUDA (silent NaN at `default`, an
+    illegal access at max-autotune: huggingface/lerobot#4178). The only cumsum dynamo may see in
+    CR's sampler or training pass is π0.5's prefix position ids, one per prefix pass."""
+    graphs = []
+
+    def capture(graph_module, example_inputs):
+        graphs.append(graph_module)
+        return graph_module.forward
+
+    camera = {"observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, IMAGE, IMAGE))}
+    config = tiny_config(num_thought_slots=2, num_inference_steps=3, thought_curriculum_steps=(0, 0))
+    config.input_features = camera | {"observation.state": config.input_features["observation.state"]}
+    policy = CRPolicy(config)
+    batch = tiny_batch(config, batch_size=1)
+    images, img_masks = policy._preprocess_images(batch)
+    tokens, masks = policy._language(batch)
+    sample = torch.compile(policy.model.sample_actions, backend=capture, fullgraph=True)
+    with torch.no_grad():
+        sample(images, img_masks, tokens, masks, num_slots=2)
+    noise = torch.zeros(1, config.chunk_size, config.max_action_dim)
+    train = torch.compile(policy.model.forward, backend=capture, fullgraph=True)
+    train(images, img_masks, tokens, masks, noise, torch.full((1,), 0.5), 2)
+
+    def cumsums(graph_module) -> int:
+        return sum("cumsum" in str(node.target) for node in graph_module.graph.nodes)
+
+    assert len(graphs) == 2
+    assert [cumsums(g) for g in graphs] == [1, 1]

@@ -3,7 +3,7 @@ import torch
 from torch import Tensor
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 
-from lerobot_policy_cr.modeling_cr import CRPolicy
+from lerobot_policy_cr.modeling_cr import CRPolicy, action_block_starts
 from lerobot_policy_cr.thoughts import ThoughtInterface
 from tiny import ACTION_DIM, model_inputs, tiny_batch, tiny_config
 
@@ -69,7 +69,12 @@ def test_cached_action_expert_equals_joint_attention_over_prefix_thoughts_and_ac
         context, thoughts = model.think(*inputs, 2)
         cached = model.velocity(context, x_t, time)
         embs, pad, att = model.embed_prefix(*inputs)
-        suffix, suffix_pad, suffix_att, cond = model.embed_suffix(x_t, time)
+        suffix, suffix_pad, _, cond = model.embed_suffix(x_t, time)
+        config = model.config
+        suffix_att = action_block_starts(
+            config.chunk_size, config.action_chunk_len, config.use_chunk_causal_mask
+        )
+        suffix_att = suffix_att[None].expand(2, -1)
         ones = torch.ones(2, 2, dtype=torch.bool)
         full_pad = torch.cat([pad, ones, suffix_pad], 1)
         full_att = torch.cat([att.long(), ones.long(), suffix_att.long()], 1)
@@ -266,8 +271,9 @@ def test_each_ablation_builds_trains_and_removes_exactly_its_parts(switch, remov
     terms = {"fm", "wae_rec", "mmd", "verify"}
     assert set(infos[1]) & terms == (set(infos[0]) & terms) - removed_losses
     if switch == "use_chunk_causal_mask":
-        assert ablated.model._suffix_block_starts.tolist() == [1] + [0] * 15
-        assert full.model._suffix_block_starts.tolist() == [1, 0, 0, 0] * 4
+        assert ablated.model._suffix_mask.all()  # one block over the horizon
+        block = torch.arange(16) // 4  # chunks of C = 4: chunk k sees chunks <= k
+        assert torch.equal(full.model._suffix_mask, block[None, :] <= block[:, None])
 
 
 def test_reduction_none_gives_per_sample_losses_with_the_same_mean():
@@ -295,6 +301,28 @@ def test_padded_action_steps_do_not_enter_the_losses():
     b, _ = policy.compute_losses(changed)
     for name in ("fm", "verify"):
         assert torch.allclose(a[name], b[name])
+
+
+def test_a_compiled_policy_starts_a_cuda_graph_step_per_call_and_keeps_copies(monkeypatch):
+    """compile_mode=max-autotune on CUDA replays CUDA graphs, and a replay overwrites the last
+    one's outputs, while the action queue, RTC's leftover chunk and `latest_latent_codes` outlive
+    the call: each call starts a new step, and the policy keeps copies of what the sampler returned."""
+    policy = make_policy(compile_model=True)
+    returned, steps = [], []
+
+    def sampler(*args, **kwargs):  # the eager sampler in the compiled one's place
+        returned.append(policy.model.sample_actions(*args, **kwargs))
+        return returned[-1]
+
+    policy._sample_actions = sampler
+    monkeypatch.setattr(torch.compiler, "cudagraph_mark_step_begin", lambda: steps.append(len(returned)))
+    policy.training_step.fill_(10**6)
+    actions = policy.predict_action_chunk(tiny_batch(policy.config, batch_size=1))
+    ((raw_actions, raw_thoughts),) = returned
+    assert steps == [0]  # before the sampler ran
+    for kept, raw in ((actions, raw_actions), (policy.latest_latent_codes, raw_thoughts.code)):
+        assert kept.untyped_storage().data_ptr() != raw.untyped_storage().data_ptr()
+        assert torch.equal(kept, raw[..., : kept.shape[-1]])
 
 
 def test_select_action_serves_the_queue_and_thinks_once_per_horizon():
