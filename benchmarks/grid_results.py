@@ -21,6 +21,16 @@ FROM_BASE_RESULTS = RESULTS_DIR / "metaworld_from_base.jsonl"
 LATENT_CALIBRATION = RESULTS_DIR / "latent_calibration.jsonl"
 
 EVIDENCE = ("pi05_like", "full")  # the paired comparison, its reference first
+# The first base of the from-base grid, lost with its machine before bases were committed: its
+# rows name it by the commit it was trained at, not by the hash of its weights.
+FIRST_BASE = "d5bf05f"
+
+
+def base_of(row: dict) -> str:
+    """The base a row's model started from: the hash of its weights (`metaworld_base.trained_base`),
+    or FIRST_BASE."""
+    base = row["base"]
+    return base["sha256"] if isinstance(base, dict) and "sha256" in base else FIRST_BASE
 
 
 def rows(results: Path) -> list[dict]:

@@ -19,18 +19,27 @@ a skill with a grid task (button-press-topdown, door-open), as a broad base shar
 its users' tasks. The experts record from seed RECORD_SEED upwards, away from every evaluation
 seed (1000 + episode) and the grid's own recordings.
 
+The base is committed (`BASE_DIR`, 1.8 MB): a fine-tune is only paired with another from the same
+base, and a base retrained on another machine is another base (float rounding differs across
+CPUs: retrained from the same code and seeds, the first base, lost with its machine, gave a
+fine-tune whose episodes differed). The script publishes its trained base there once and refuses
+to replace a different one; rows name the base by the hash of its weights.
+
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_base.py --out outputs/base
 """
 
 import argparse
+import hashlib
+import json
 import os
+import shutil
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))
 
-from grid_results import BASE_RESULTS, append, git_commit, rows
+from grid_results import BASE_RESULTS, append, base_of, git_commit, rows
 from metaworld_ablations import EVAL_SEED, VARIANTS, evaluate, final_checkpoint, train_variant
 from metaworld_main import TASKS
 
@@ -45,47 +54,78 @@ BASE_STEPS = 6000
 RECORD_SEED = 200_000
 
 
+BASE_DIR = ROOT / "benchmarks" / "base"  # the committed base: what --policy.pretrained_path names
+
+
 def base_checkpoint(out: Path, steps: int = BASE_STEPS) -> Path:
-    """The base's final checkpoint, what `--policy.pretrained_path` names."""
+    """The training run's final checkpoint under `out`."""
     return final_checkpoint(out, BASE_VARIANT, BASE_SEED, steps)
 
 
-def trained_base(out: Path, steps: int = BASE_STEPS) -> tuple[Path, dict]:
-    """The trained base's checkpoint and what a row says of it: its path inside `out` (this
-    script's --out) and the commit it was trained at."""
+def weights_hash(checkpoint: Path) -> str:
+    """The first 16 hex digits of the sha256 of a checkpoint's model.safetensors."""
+    return hashlib.sha256((checkpoint / "model.safetensors").read_bytes()).hexdigest()[:16]
+
+
+def publish_base(out: Path, steps: int) -> None:
+    """Copy the trained checkpoint's policy files (not its train_config.json, which names this
+    machine's paths) to BASE_DIR with `provenance.json`; refuse to replace a different base."""
     checkpoint = base_checkpoint(out, steps)
-    if not checkpoint.exists():
-        raise FileNotFoundError(
-            f"no base trained for {steps} steps under {out}: run benchmarks/metaworld_base.py --out {out}"
-        )
+    if BASE_DIR.exists():
+        if weights_hash(BASE_DIR) != weights_hash(checkpoint):
+            raise FileExistsError(
+                f"{BASE_DIR} holds another base (weights {weights_hash(BASE_DIR)}), the one the committed rows "
+                f"name: remove it by hand to replace it with {checkpoint} ({weights_hash(checkpoint)})"
+            )
+        return
+    BASE_DIR.mkdir(parents=True)
+    for file in checkpoint.iterdir():
+        if file.name != "train_config.json":
+            shutil.copy2(file, BASE_DIR / file.name)
     commit = (out / f"{BASE_VARIANT}-seed{BASE_SEED}" / "train_commit").read_text().strip()
-    return checkpoint, {"path": str(checkpoint.relative_to(out)), "commit": commit}
+    provenance = {"train_commit": commit, "train_steps": steps, "tasks": list(BASE_TASKS),
+                  "record_seed": RECORD_SEED, "train_flags": VARIANTS[BASE_VARIANT]}  # fmt: skip
+    (BASE_DIR / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")
 
 
-def train_base(out: Path, steps: int, expert_episodes: int) -> Path:
+def trained_base() -> tuple[Path, dict]:
+    """The committed base and what a row says of it: its path in the repository, the commit it
+    was trained at and the hash of its weights."""
+    if not (BASE_DIR / "model.safetensors").exists():
+        raise FileNotFoundError(f"no base in {BASE_DIR}: run benchmarks/metaworld_base.py --out <dir>")
+    provenance = json.loads((BASE_DIR / "provenance.json").read_text())
+    return BASE_DIR, {
+        "path": str(BASE_DIR.relative_to(ROOT)),
+        "commit": provenance["train_commit"],
+        "sha256": weights_hash(BASE_DIR),
+    }
+
+
+def train_base(out: Path, steps: int, expert_episodes: int) -> None:
     from record_metaworld import record
 
     assert not set(BASE_TASKS) & set(TASKS.split(",")), "the grid's tasks are held out of the base"
     if not (out / "dataset" / "meta" / "info.json").exists():
         record(out / "dataset", list(BASE_TASKS), expert_episodes, seed=RECORD_SEED)
     train_variant(out, BASE_VARIANT, BASE_SEED, steps, VARIANTS[BASE_VARIANT], save_freq=steps // 6)
-    return base_checkpoint(out, steps)
+    publish_base(out, steps)
 
 
-def evaluate_base(out: Path, steps: int, episodes: int) -> None:
-    """One BASE_RESULTS row per own task, each from its own lerobot-eval (episode seeds from
-    EVAL_SEED; one run over all twelve would draw each task's flow noise after the tasks before
-    it), once per task, training length and episode count."""
-    done = {(r["task"], r["train_steps"], r["episodes"]) for r in rows(BASE_RESULTS)}
-    checkpoint, base = trained_base(out, steps)
+def evaluate_base(out: Path, episodes: int) -> None:
+    """One BASE_RESULTS row per own task, each from its own lerobot-eval of the committed base
+    (episode seeds from EVAL_SEED; one run over all twelve would draw each task's flow noise after
+    the tasks before it), once per task, base and episode count."""
+    checkpoint, base = trained_base()
+    done = {(r["task"], base_of(r), r["episodes"]) for r in rows(BASE_RESULTS)}
     for task in BASE_TASKS:
-        if (task, steps, episodes) in done:
+        if (task, base["sha256"], episodes) in done:
             continue
-        success = evaluate(checkpoint, out / "base-eval" / f"{task}-{steps}", "none", 0.0, episodes, EVAL_SEED,
-                           (task,))["success"][task]  # fmt: skip
-        append(BASE_RESULTS, {"task": task, "success": success, "episodes": episodes, "train_steps": steps,
-                              "train_flags": VARIANTS[BASE_VARIANT], "base": base["path"],
-                              "train_commit": base["commit"], "commit": git_commit()})  # fmt: skip
+        success = evaluate(checkpoint, out / "base-eval" / f"{task}-{base['sha256']}", "none", 0.0, episodes,
+                           EVAL_SEED, (task,))["success"][task]  # fmt: skip
+        provenance = json.loads((checkpoint / "provenance.json").read_text())
+        append(BASE_RESULTS, {"task": task, "success": success, "episodes": episodes,
+                              "train_steps": provenance["train_steps"], "train_flags": VARIANTS[BASE_VARIANT],
+                              "base": base, "train_commit": base["commit"], "commit": git_commit()})  # fmt: skip
         print(f"base {task}: {success:.0f}%", flush=True)
 
 
@@ -100,8 +140,9 @@ def main():
     os.environ.setdefault("LP_NUM_THREADS", "1")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     out = Path(args.out)
-    print(f"base: {train_base(out, args.steps, args.expert_episodes)}", flush=True)
-    evaluate_base(out, args.steps, args.episodes)
+    train_base(out, args.steps, args.expert_episodes)
+    print(f"base: {BASE_DIR}", flush=True)
+    evaluate_base(out, args.episodes)
 
 
 if __name__ == "__main__":

@@ -7,13 +7,13 @@ lerobot-train `--policy.pretrained_path=<base>` (the main job's flags, CR's modu
 the base's), evaluate it with stock lerobot-eval at `none` and the graded `position_widened`
 strengths on two sets of episode seeds (`EVAL_SEEDS`: most of a seed's paired difference in the
 from-scratch grid was which episodes succeeded; the renderer averages a cell's sets), and append
-one row to FROM_BASE_RESULTS naming the base (path and commit). Then the second tier
+one row to FROM_BASE_RESULTS naming the base (the committed one, `metaworld_base.BASE_DIR`: its
+path, training commit and weights hash; a cell is done only for the base its row names). Then the second tier
 (`SECOND_TIER`), paired against full. `--calibrate-latent` fine-tunes full at each latent size of
 `LATENT_DIMS` (rows to LATENT_CALIBRATION), to fix `LATENT_DIM`.
 
-    MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_from_base.py --base-out outputs/base \\
-        --out outputs/from_base --seeds 1,3,5
-    python benchmarks/metaworld_from_base.py --base-out outputs/base --calibrate-latent --seeds 1
+    MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_from_base.py --out outputs/from_base --seeds 1,3,5
+    python benchmarks/metaworld_from_base.py --calibrate-latent --seeds 1
 """
 
 import argparse
@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))
 
-from grid_results import EVIDENCE, FROM_BASE_RESULTS, LATENT_CALIBRATION, append, rows
+from grid_results import EVIDENCE, FROM_BASE_RESULTS, LATENT_CALIBRATION, append, base_of, rows
 from metaworld_ablations import SEEDS, VARIANTS, cell_row, graded_shifts, train_variant
 from metaworld_base import trained_base
 from metaworld_main import TASKS
@@ -83,6 +83,7 @@ def fill(out, base, variants, seeds, steps, episodes):
     done = {
         (r["variant"], r["seed"], r["perturbation"], r["strength"], r["eval_seed"])
         for r in rows(FROM_BASE_RESULTS)
+        if base_of(r) == base[1]["sha256"]
     }
     for cell in grid_cells():
         if cell in done or cell[0] not in variants or cell[1] not in seeds:
@@ -94,7 +95,11 @@ def fill(out, base, variants, seeds, steps, episodes):
 
 def calibrate_latent(out, base, seeds, steps, episodes):
     """Full CR at each of LATENT_DIMS, at `none` and the first graded strength, the first eval set."""
-    done = {(r["latent_dim"], r["seed"], r["strength"]) for r in rows(LATENT_CALIBRATION)}
+    done = {
+        (r["latent_dim"], r["seed"], r["strength"])
+        for r in rows(LATENT_CALIBRATION)
+        if base_of(r) == base[1]["sha256"]
+    }
     shifts = graded_shifts()[:2]
     for seed in seeds:
         for latent_dim in LATENT_DIMS:
@@ -112,7 +117,6 @@ def calibrate_latent(out, base, seeds, steps, episodes):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--base-out", default="outputs/base", help="metaworld_base.py's --out")
     parser.add_argument("--out", default="outputs/from_base")
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task and eval seed")
@@ -126,7 +130,8 @@ def main():
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from record_metaworld import record
 
-    out, base = Path(args.out), trained_base(Path(args.base_out))
+    base = trained_base()
+    out = Path(args.out) / base[1]["sha256"]  # a fine-tune is reused only from its own base
     seeds = [int(s) for s in args.seeds.split(",")]
     if not (out / "dataset" / "meta" / "info.json").exists():
         record(out / "dataset", TASKS.split(","), args.expert_episodes)  # the from-scratch grid's demos

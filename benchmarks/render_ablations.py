@@ -25,10 +25,12 @@ from grid_results import (
     EVIDENCE,
     EVIDENCE_RESULTS,
     EVIDENCE_REUSABILITY,
+    FIRST_BASE,
     FROM_BASE_RESULTS,
     LATENT_CALIBRATION,
     RESULTS,
     REUSABILITY,
+    base_of,
 )
 from grid_results import rows as read_rows
 from scipy import stats
@@ -86,19 +88,24 @@ def merge_eval_seeds(rows: list[dict]) -> list[dict]:
     return merged
 
 
+def base_name(base: str) -> str:
+    return "first base (lost)" if base == FIRST_BASE else f"base {base}"
+
+
 def base_table(rows: list[dict]) -> str:
-    """Markdown: the base's success on each of its own tasks and their mean, per training length."""
-    lengths = sorted({r["train_steps"] for r in rows})
+    """Markdown: each base's success on each of its own tasks and their mean, a column per base
+    (`base_of`), the first base (if any) first."""
+    bases = sorted({base_of(r) for r in rows}, key=lambda b: b != FIRST_BASE)
     tasks = list(dict.fromkeys(r["task"] for r in rows))
-    success = {(r["task"], r["train_steps"]): r["success"] for r in rows}
+    success = {(r["task"], base_of(r)): r["success"] for r in rows}
     lines = [
-        "| task | " + " | ".join(f"{n} steps" for n in lengths) + " |",
-        "|---" * (len(lengths) + 1) + "|",
+        "| task | " + " | ".join(f"{base_name(b)}, {rows[0]['train_steps']} steps" for b in bases) + " |",
+        "|---" * (len(bases) + 1) + "|",
     ]
     for task in tasks:
-        cells = [f"{success[(task, n)]:.0f}" if (task, n) in success else "–" for n in lengths]
+        cells = [f"{success[(task, b)]:.0f}" if (task, b) in success else "–" for b in bases]
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    means = [np.mean([success[(t, n)] for t in tasks if (t, n) in success]) for n in lengths]
+    means = [np.mean([success[(t, b)] for t in tasks if (t, b) in success]) for b in bases]
     lines.append("| **mean** | " + " | ".join(f"**{m:.1f}**" for m in means) + " |")
     return "\n".join(lines)
 
@@ -361,12 +368,15 @@ def render_all(readme: Path = README) -> str:
         base = base_table(read_rows(BASE_RESULTS))
         write_section(readme, "base", base)
         written.append(base)
-    if FROM_BASE_RESULTS.exists():
-        rows = merge_eval_seeds(read_rows(FROM_BASE_RESULTS))
-        tables = "\n\n".join([success_table(rows), paired_differences(rows), episode_noise(rows)])
-        robustness_curve(rows, FROM_BASE_RESULTS.with_suffix(".png"))
-        write_section(readme, "from_base", tables)
-        written.append(tables)
+    if FROM_BASE_RESULTS.exists():  # the committed base's grid, and the first base's rows apart
+        all_rows = read_rows(FROM_BASE_RESULTS)
+        for section, first in (("from_base", False), ("from_first_base", True)):
+            rows = merge_eval_seeds([r for r in all_rows if (base_of(r) == FIRST_BASE) == first])
+            tables = "\n\n".join([success_table(rows), paired_differences(rows), episode_noise(rows)])
+            if not first:
+                robustness_curve(rows, FROM_BASE_RESULTS.with_suffix(".png"))
+            write_section(readme, section, tables)
+            written.append(tables)
     if LATENT_CALIBRATION.exists():
         latent = success_table(
             [r | {"variant": f"full d_z={r['latent_dim']}"} for r in read_rows(LATENT_CALIBRATION)]

@@ -231,15 +231,18 @@ def test_eval_seed_sets_are_averaged_per_cell_and_partial_cells_wait():
     ]
 
 
-def test_base_table_lists_each_own_task_and_the_mean():
+def test_base_table_lists_each_own_task_and_the_mean_a_column_per_base():
     from render_ablations import base_table
 
-    rows = [{"task": "reach-v3", "success": 90.0, "train_steps": 6000},
-            {"task": "push-v3", "success": 40.0, "train_steps": 6000}]  # fmt: skip
+    first = "pi05_like-seed1/train/checkpoints/006000/pretrained_model"  # how the first base's rows name it
+    committed = {"path": "benchmarks/base", "commit": "abc1234", "sha256": "0123456789abcdef"}
+    rows = [{"task": "reach-v3", "success": 90.0, "train_steps": 6000, "base": committed},
+            {"task": "push-v3", "success": 40.0, "train_steps": 6000, "base": committed},
+            {"task": "reach-v3", "success": 20.0, "train_steps": 6000, "base": first}]  # fmt: skip
     assert base_table(rows).splitlines() == [
-        "| task | 6000 steps |",
-        "|---|---|",
-        "| reach-v3 | 90 |",
-        "| push-v3 | 40 |",
-        "| **mean** | **65.0** |",
+        "| task | first base (lost), 6000 steps | base 0123456789abcdef, 6000 steps |",
+        "|---|---|---|",
+        "| reach-v3 | 20 | 90 |",
+        "| push-v3 | – | 40 |",
+        "| **mean** | **20.0** | **65.0** |",
     ]
