@@ -4,6 +4,8 @@
     python benchmarks/benchmark_cr.py --sizes full        # π0.5 sizes in bf16 on a GPU
     python benchmarks/benchmark_cr.py --passes            # + time per Gemma pass (prefix, thoughts, Euler)
     python benchmarks/benchmark_cr.py --compile --sizes bench   # compiled CR / compiled π0.5, beside eager
+    python benchmarks/benchmark_cr.py --compile --sizes bench --gradient-checkpointing \
+        --output benchmarks/results/compile_checkpointing.json     # the same, checkpointed
 
 Figures (median over --repeats after --warmup; on CPU the ratios are medians of ratios of
 models timed in the same round): `infer_s`, `predict_action_chunk` at batch 1
@@ -16,9 +18,11 @@ The π0.5 baseline is LeRobot's own code: `PI05Pytorch.forward` (its joint train
 not known to `get_gemma_config`, so there the same two methods run on a `CRModel` built with
 use_thoughts=false and use_chunk_causal_mask=false, whose modules are exactly π0.5's (the
 tests check key and shape parity at the π0.5 sizes).
-With `--compile` both models run eager and compiled (`compile_model=true`: CR's training pass and
-sampler; π0.5's `forward` and `sample_actions` wrapped as LeRobot's `PI05Pytorch` wraps them),
-inference at batch 1 and a training step, each pair timed in turns; the first call compiles.
+With `--compile` both models run eager and compiled (`compile_model=true`: CR's training pass,
+teacher pass and sampler; π0.5's `forward` and `sample_actions` wrapped as LeRobot's `PI05Pytorch`
+wraps them), inference at batch 1 and a training step, each pair timed in turns; the first call
+compiles. It does so in each of the three fine-tuning recipes (`RECIPES`: full, expert-only with
+`train_expert_only=true`, LoRA at LeRobot's default targets and rank), both models alike.
 Writes the table to stdout and everything to --output (JSON).
 """
 
@@ -33,11 +37,13 @@ import time
 from pathlib import Path
 
 import torch
+from lerobot.configs.default import PeftConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, PI05Policy, PI05Pytorch
 
 from lerobot_policy_cr import CRConfig
+from lerobot_policy_cr.adapters import add_adapter, default_targets
 from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy
 
 SIZES = {  # variant, image px, prompt tokens
@@ -47,6 +53,11 @@ SIZES = {  # variant, image px, prompt tokens
 }
 STATE_DIM, ACTION_DIM = 8, 7
 MODELS = ("pi05", "cr", "cr_no_verify")
+RECIPES = {  # name: (config fields, LoRA adapter): the three ways users fine-tune
+    "full": ({}, False),
+    "expert_only": ({"train_expert_only": True}, False),
+    "lora": ({}, True),
+}
 
 
 def cr_config(size: str, cameras: int = 3, horizon: int = 16, slots: int = 2, **overrides) -> CRConfig:
@@ -114,6 +125,13 @@ class Pi05Baseline:
             self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
         self.optimizer = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=1e-5)
 
+    def add_lora(self) -> None:
+        """π0.5's default LoRA targets at LeRobot's default rank, the rest frozen."""
+        from peft import LoraConfig
+
+        add_adapter(self.model, LoraConfig(**default_targets(use_thoughts=False), r=PeftConfig.r))
+        self.optimizer = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=1e-5)
+
     def train_step(self, inputs, actions):
         self.model.train()  # as lerobot-train; PI05Policy.predict_action_chunk sets eval()
         noise = self.model.sample_noise(actions.shape, actions.device)
@@ -135,6 +153,14 @@ class Pi05Baseline:
 class CRRunner:
     def __init__(self, config: CRConfig):
         self.policy = CRPolicy(config)
+        self.optimizer = torch.optim.AdamW(
+            [p for p in self.policy.get_optim_params() if p.requires_grad], lr=1e-5
+        )
+
+    def add_lora(self) -> None:
+        """What `lerobot-train --peft.method_type=LORA` does: CR's default targets, LeRobot's rank."""
+        self.policy.config.pretrained_path = "random weights"  # PEFT refuses a run from scratch
+        self.policy.wrap_with_peft(peft_cli_overrides={"r": PeftConfig.r})
         self.optimizer = torch.optim.AdamW(
             [p for p in self.policy.get_optim_params() if p.requires_grad], lr=1e-5
         )
@@ -167,10 +193,14 @@ def make_batch(config: CRConfig, batch_size: int) -> dict:
     }
 
 
-def build(model: str, config: CRConfig):
+def build(model: str, config: CRConfig, lora: bool = False):
     if model == "pi05":
-        return Pi05Baseline(config)
-    return CRRunner(CRConfig(**{**vars(config), "use_self_verification": model == "cr"}))
+        runner = Pi05Baseline(config)
+    else:
+        runner = CRRunner(CRConfig(**{**vars(config), "use_self_verification": model == "cr"}))
+    if lora:
+        runner.add_lora()
+    return runner
 
 
 def _sync(device):
@@ -219,8 +249,9 @@ def steps(model: str, runner, config: CRConfig, train_batch: int):
     return (lambda: runner.train_step(train)), (lambda: runner.infer(infer))
 
 
-def measure(configs: dict[str, tuple[str, CRConfig]], args) -> dict[str, dict]:
-    """infer_s and train_s (medians) of each named (model, config), the first being π0.5.
+def measure(configs: dict[str, tuple[str, CRConfig]], args, lora: bool = False) -> dict[str, dict]:
+    """infer_s and train_s (medians) of each named (model, config), the first being π0.5; every
+    model with a LoRA adapter when `lora`.
 
     On CPU all models are timed in turns, and `infer_ratio` / `train_ratio` are the medians
     over rounds of each round's model / π0.5 ratio: a pair timed seconds apart shares the
@@ -235,7 +266,7 @@ def measure(configs: dict[str, tuple[str, CRConfig]], args) -> dict[str, dict]:
         for name, (model, config) in configs.items():
             torch.cuda.empty_cache()
             torch.cuda.reset_peak_memory_stats()
-            train, infer = steps(model, build(model, config), config, train_batch)
+            train, infer = steps(model, build(model, config, lora), config, train_batch)
             rows[name] = {
                 "infer_s": statistics.median(interleaved_times({name: infer}, args.warmup, args.repeats, device)[name]),
                 "train_s": statistics.median(interleaved_times({name: train}, args.warmup, args.train_repeats, device)[name]),
@@ -250,7 +281,7 @@ def measure(configs: dict[str, tuple[str, CRConfig]], args) -> dict[str, dict]:
             }
         return rows
     closures = {
-        name: steps(model, build(model, config), config, train_batch)
+        name: steps(model, build(model, config, lora), config, train_batch)
         for name, (model, config) in configs.items()
     }
     infer = interleaved_times({n: c[1] for n, c in closures.items()}, args.warmup, args.repeats, device)
@@ -436,35 +467,42 @@ def pass_profile(size: str, args) -> dict[str, dict]:
 
 
 def compiled_table(size: str, args) -> dict:
-    """CR / π0.5, eager and compiled (`compile_model=true`, `--compile-mode`), at one size; beside
-    them `cr_action_only` (CR with thoughts and the chunk-causal mask off: π0.5's network through
-    CR's code), which tells CR's passes from what the thoughts add."""
+    """CR / π0.5 in each of `RECIPES`, eager and compiled (`compile_model=true`, `--compile-mode`),
+    at one size; beside them, in the full fine-tune, `cr_action_only` (CR with thoughts and the
+    chunk-causal mask off: π0.5's network through CR's code), which tells CR's passes from what
+    the thoughts add."""
     out = {}
-    for label, compile_settings in (
-        ("eager", {}),
-        ("compiled", {"compile_model": True, "compile_mode": args.compile_mode}),
-    ):
-        config = cr_config(size, **switches(args), **compile_settings)
-        action_only = cr_config(
-            size, slots=0, use_chunk_causal_mask=False, **switches(args), **compile_settings
-        )
-        rows = measure(
-            {"pi05": ("pi05", config), "cr": ("cr", config), "cr_action_only": ("cr", action_only)}, args
-        )
-        ratios = {
-            name: {k: rows[name][f"{k}_ratio"] for k in ("infer", "train")}
-            for name in ("cr", "cr_action_only")
-        }
-        out[label] = {"rows": rows, "cr/pi05": ratios["cr"], "cr_action_only/pi05": ratios["cr_action_only"]}
-    print(f"\n{size} (mode {args.compile_mode}):{'':<17}{'infer':>8}{'train':>8}   π0.5 s: infer, train")
-    for label, table in out.items():
-        pi05 = table["rows"]["pi05"]
-        for name in ("cr", "cr_action_only"):
-            ratio = table[f"{name}/pi05"]
-            print(
-                f"  {label:<9}{name + ' / π0.5':<24}{ratio['infer']:>8.3f}{ratio['train']:>8.3f}"
-                f"   {pi05['infer_s']:.4f}, {pi05['train_s']:.4f}"
-            )
+    for recipe in args.recipes:
+        fields, lora = RECIPES[recipe]
+        out[recipe] = {}
+        for label, compile_settings in (
+            ("eager", {}),
+            ("compiled", {"compile_model": True, "compile_mode": args.compile_mode}),
+        ):
+            settings = {**switches(args), **fields, **compile_settings}
+            configs = {
+                "pi05": ("pi05", cr_config(size, **settings)),
+                "cr": ("cr", cr_config(size, **settings)),
+            }
+            if recipe == "full":
+                configs["cr_action_only"] = (
+                    "cr",
+                    cr_config(size, slots=0, use_chunk_causal_mask=False, **settings),
+                )
+            rows = measure(configs, args, lora)
+            ratios = {
+                name: {k: rows[name][f"{k}_ratio"] for k in ("infer", "train")}
+                for name in configs
+                if name != "pi05"
+            }
+            out[recipe][label] = {"rows": rows} | {f"{name}/pi05": ratio for name, ratio in ratios.items()}
+            pi05 = rows["pi05"]
+            for name, ratio in ratios.items():
+                print(
+                    f"  {size} {recipe:<12}{label:<9}{name + ' / π0.5':<24}{ratio['infer']:>8.3f}{ratio['train']:>8.3f}"
+                    f"   π0.5 s: {pi05['infer_s']:.4f}, {pi05['train_s']:.4f}",
+                    flush=True,
+                )  # fmt: skip
     return out
 
 
@@ -498,12 +536,18 @@ def main():
     parser.add_argument("--compile", action="store_true", help="eager and compiled CR / π0.5 only")
     parser.add_argument("--compile-mode", default="default", help="torch.compile mode with --compile")
     parser.add_argument(
+        "--recipes", nargs="+", default=list(RECIPES), choices=list(RECIPES), help="with --compile"
+    )
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument(
         "--output", default=None, help="JSON (default results.json, results/compile.json with --compile)"
     )
     parser.add_argument("--rss-probe", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.rss_probe:
         return rss_probe(json.loads(args.rss_probe))
+    if args.threads:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = "cuda" if "full" in args.sizes else "cpu"
     report = {
