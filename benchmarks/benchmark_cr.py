@@ -432,9 +432,9 @@ class PassCounter:
 
 
 def pass_profile(size: str, args) -> dict[str, dict]:
-    """Where inference time goes, pass by pass: the prefix pass (CR's reads query 1 with it), CR's
-    thought passes, the action expert's Euler passes and the rest (vision tower, embeddings);
-    and the forward Gemma passes of a training step (backward adds its own)."""
+    """Where inference time goes, pass by pass: the prefix pass, CR's thought passes, the action
+    expert's Euler passes and the rest (vision tower, embeddings); and the forward Gemma passes
+    of a training step (backward adds its own)."""
     config = cr_config(size, **switches(args))
     euler = config.num_inference_steps
     profile = {}

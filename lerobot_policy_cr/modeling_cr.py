@@ -5,7 +5,7 @@ One training step (paper, section "Continuous Reasoning"):
 2. each thought slot i reads the cache with its learned query, giving the raw thought tau_i;
    its code z_i = q_phi(tau_i) is decoded to tau_hat_i = p_psi(z_i), which is written at slot
    i and committed to the cache, so slot i + 1 attends to slots <= i (`CRModel.think`; the
-   prefix and N thoughts take N + 1 VLM passes);
+   prefix and N thoughts take N + 2 VLM passes);
 3. the action expert predicts the flow-matching field over the cache with the chunk-causal
    mask (`CRModel.velocity`);
 4. the EMA teacher encodes the same prefix with its own weights, decodes the student's codes
@@ -72,14 +72,11 @@ def suffix_attention_mask(context_pad: Tensor, suffix_mask: Tensor) -> Tensor:
     return torch.cat([to_context, suffix_mask.expand(batch, -1, -1)], dim=2)
 
 
-def prefix_attention_mask(pad: Tensor, length: int) -> Tensor:
-    """(B, L', L') bool over the tokens of a prefix pass, `pad` (B, L'): the first `length` (the
-    observation prefix) are π0.5's one bidirectional block (`embed_prefix`'s att_masks are all
-    0), each later token (a slot query) a block of its own that sees the valid prefix and itself.
-    What `make_att_2d_masks` gives for those blocks, without its cumsums (see `suffix_block_mask`)."""
-    index = torch.arange(pad.shape[1], device=pad.device)
-    blocks = (index[None, :] < length) | (index[None, :] <= index[:, None])
-    return blocks & pad[:, None, :] & pad[:, :, None]
+def prefix_attention_mask(pad: Tensor) -> Tensor:
+    """(B, L, L) bool: the observation prefix, `pad` (B, L), is π0.5's one bidirectional block
+    (`embed_prefix`'s att_masks are all 0): every valid token sees every valid token. What
+    `make_att_2d_masks` gives for it, without its cumsums (see `suffix_block_mask`)."""
+    return pad[:, None, :] & pad[:, :, None]
 
 
 def append_attention_mask(context_pad: Tensor, count: int) -> Tensor:
@@ -218,22 +215,14 @@ class CRModel(PI05Pytorch):
             checkpoint=self.gradient_checkpointing_enabled and torch.is_grad_enabled(),
         )
 
-    def encode_prefix(
-        self, images, img_masks, tokens, masks, query: Tensor | None = None
-    ) -> tuple[Context, Tensor | None]:
-        """Images and language through the VLM once; the prefix is bidirectional and never sees
-        thoughts. A slot query (B, 1, D) may ride along as a read: it sees the whole prefix, is
-        left out of the cache, and its final hidden state (B, 1, D) is returned."""
+    def encode_prefix(self, images, img_masks, tokens, masks) -> Context:
+        """Images and language through the VLM once, into a new cache; the prefix is
+        bidirectional and never sees thoughts."""
         embs, pad, _ = self.embed_prefix(images, img_masks, tokens, masks)
-        length = pad.shape[1]
-        if query is not None:
-            embs = torch.cat([embs, query.to(embs.dtype)], 1)
-            pad = torch.cat([pad, torch.ones_like(pad[:, :1])], 1)
         cache = KVCache(len(self.vlm.layers))
-        mask, positions = prefix_attention_mask(pad, length), torch.cumsum(pad, dim=1) - 1
-        hidden = self.gemma_pass(self.vlm, embs, mask, positions, cache, commit=length)
-        context = Context(cache=cache, pad=pad[:, :length], prefix_length=length)
-        return context, None if query is None else hidden[:, -1:]
+        mask, positions = prefix_attention_mask(pad), torch.cumsum(pad, dim=1) - 1
+        self.gemma_pass(self.vlm, embs, mask, positions, cache, commit=pad.shape[1])
+        return Context(cache=cache, pad=pad, prefix_length=pad.shape[1])
 
     def _append(self, context: Context, embeds: Tensor, read_last: bool) -> Tensor:
         """New tokens (B, m, D) after the context at the next positions, each its own attention
@@ -250,29 +239,22 @@ class CRModel(PI05Pytorch):
 
     def think(self, images, img_masks, tokens, masks, num_slots: int) -> tuple[Context, Thoughts | None]:
         """The prefix and sequential thoughts (paper, "Instantiating continuous reasoning as
-        structured thoughts"), in num_slots + 1 VLM passes over the cache (+1 with gradients).
+        structured thoughts"), in num_slots + 2 VLM passes over the cache (1 without slots).
 
         For i = 1..N: tau_i = VLM(query_i | prefix, tau_hat_<i), z_i = q_phi(tau_i),
         tau_hat_i = p_psi(z_i), committed to the cache at slot i, so slot i + 1 attends to
-        slots <= i only. Pass 0 encodes the prefix and reads query 1; pass i commits tau_hat_i
-        and reads query i + 1 with it; the last pass commits tau_hat_N. Runs with gradients in
-        training (no teacher forcing). Thoughts are None when no slot is active.
+        slots <= i only. Pass 0 encodes the prefix, pass 1 reads query 1; pass i + 1 commits
+        tau_hat_i and reads query i + 1 with it; the last pass commits tau_hat_N. Query 1 reads in
+        a pass of its own: riding with the prefix pass it would keep the prefix's last-layer
+        activations for backward, and on a CPU the odd-length prefix pass costs more than the
+        extra pass (`benchmarks/README.md`, "Cost over π0.5"). Runs with gradients in training
+        (no teacher forcing). Thoughts are None when no slot is active.
         """
-        queries = (
-            [q.expand(tokens.shape[0], 1, -1) for q in self.thoughts.slot_queries[:num_slots, None]]
-            if num_slots
-            else []
-        )
-        if queries and torch.is_grad_enabled():
-            # A read riding with the prefix pass would keep the prefix's last-layer activations
-            # for backward (a 1/depth share of its activation memory): with gradients, query 1
-            # reads in a pass of its own (N + 2 passes).
-            context, _ = self.encode_prefix(images, img_masks, tokens, masks)
-            hidden = self._append(context, queries[0], read_last=True)
-        else:
-            context, hidden = self.encode_prefix(
-                images, img_masks, tokens, masks, queries[0] if queries else None
-            )
+        context = self.encode_prefix(images, img_masks, tokens, masks)
+        if not num_slots:
+            return context, None
+        queries = [q.expand(tokens.shape[0], 1, -1) for q in self.thoughts.slot_queries[:num_slots, None]]
+        hidden = self._append(context, queries[0], read_last=True)
         taus, codes, tau_hats = [], [], []
         for i in range(num_slots):
             tau = hidden[:, -1:].float()
@@ -283,8 +265,6 @@ class CRModel(PI05Pytorch):
             hidden = self._append(
                 context, torch.cat([tau_hat, queries[i + 1]], 1) if more else tau_hat, read_last=more
             )
-        if not num_slots:
-            return context, None
         return context, Thoughts(
             tau=torch.cat(taus, 1), code=torch.cat(codes, 1), tau_hat=torch.cat(tau_hats, 1)
         )
@@ -311,7 +291,7 @@ class CRModel(PI05Pytorch):
         decode/expert path: the prefix never attends to thoughts."""
         if prefix is None:
             with torch.no_grad():
-                prefix, _ = self.encode_prefix(images, img_masks, tokens, masks)
+                prefix = self.encode_prefix(images, img_masks, tokens, masks)
         context = prefix.prefix()
         self.commit_codes(context, codes)
         return self.velocity(context, x_t, time)

@@ -44,23 +44,11 @@ def test_no_chunk_mask_is_one_block():
     assert torch.equal(mask[0], expected)
 
 
-def test_prefix_mask_is_one_bidirectional_block_that_a_slot_query_reads():
-    """Prefix of 4 (token 2 padding) and one query: the prefix never sees the query."""
-    pad = torch.tensor([[True, True, False, True, True]])
-    expected = torch.tensor(
-        [
-            [1, 1, 0, 1, 0],
-            [1, 1, 0, 1, 0],
-            [0, 0, 0, 0, 0],
-            [1, 1, 0, 1, 0],
-            [1, 1, 0, 1, 1],
-        ],
-        dtype=torch.bool,
-    )
-    assert torch.equal(prefix_attention_mask(pad, 4)[0], expected)
-    assert torch.equal(prefix_attention_mask(pad[:, :4], 4)[0], expected[:4, :4])
-    att = torch.tensor([[0, 0, 0, 0, 1]])  # what make_att_2d_masks builds from att_masks
-    assert torch.equal(prefix_attention_mask(pad, 4), make_att_2d_masks(pad, att))
+def test_prefix_mask_is_one_bidirectional_block_of_its_valid_tokens():
+    pad = torch.tensor([[True, True, False, True]])  # prefix token 2 is padding
+    expected = torch.tensor([[1, 1, 0, 1], [1, 1, 0, 1], [0, 0, 0, 0], [1, 1, 0, 1]], dtype=torch.bool)
+    assert torch.equal(prefix_attention_mask(pad)[0], expected)
+    assert torch.equal(prefix_attention_mask(pad), make_att_2d_masks(pad, torch.zeros(1, 4)))
 
 
 def test_appended_tokens_are_causal_after_the_valid_context():

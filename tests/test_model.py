@@ -47,7 +47,7 @@ def test_tiny_size_is_well_under_five_million_parameters():
     assert sum(p.numel() for p in policy.model.parameters()) < 1_000_000
 
 
-@pytest.mark.parametrize("grad", [False, True])  # with gradients, query 1 reads in its own pass
+@pytest.mark.parametrize("grad", [False, True])
 def test_sequential_cached_thoughts_equal_a_cache_free_recomputation(grad):
     policy = make_policy(num_thought_slots=3)
     inputs = model_inputs(policy, tiny_batch(policy.config))
@@ -147,7 +147,7 @@ def test_codes_committed_in_one_pass_are_block_causal():
 
     def committed(c):
         with torch.no_grad():
-            context, _ = model.encode_prefix(*inputs)
+            context = model.encode_prefix(*inputs)
             model.commit_codes(context, c)
         return context
 
@@ -452,9 +452,9 @@ def test_teacher_commits_all_codes_in_one_pass_as_if_one_by_one():
     inputs = model_inputs(policy, tiny_batch(policy.config))
     codes, x_t, time = torch.randn(2, 3, 128), torch.randn(2, 16, 32), torch.full((2,), 0.4)
     with torch.no_grad():
-        together, _ = model.encode_prefix(*inputs)
+        together = model.encode_prefix(*inputs)
         model.commit_codes(together, codes)
-        one_by_one, _ = model.encode_prefix(*inputs)
+        one_by_one = model.encode_prefix(*inputs)
         for i in range(3):
             model.commit_codes(one_by_one, codes[:, i : i + 1])
         assert torch.equal(together.pad, one_by_one.pad)
@@ -597,18 +597,3 @@ def test_every_tensor_a_pass_makes_is_on_the_device_of_its_inputs():
         assert teacher.act_from_codes(*inputs, thoughts.code, x_t, time, prefix).device.type == "meta"
     actions, _ = policy.model.sample_actions(*inputs, noise=x_t, num_slots=slots)
     assert actions.device.type == "meta" and actions.shape == (2, 16, 32)
-
-
-def test_a_query_riding_with_the_prefix_reads_what_a_pass_of_its_own_reads():
-    """Sampling reads slot 1 in the prefix pass; training reads it in a pass of its own after the
-    prefix (`think`). Both give the query's final hidden state (B, 1, D), and the prefix pass
-    without a query reads nothing."""
-    model, inputs, _, _ = expert_inputs()
-    query = model.thoughts.slot_queries[:1, None].expand(2, 1, -1)
-    with torch.no_grad():
-        context, nothing = model.encode_prefix(*inputs)
-        separate = model._append(context, query, read_last=True)
-        _, riding = model.encode_prefix(*inputs, query)
-    assert nothing is None
-    assert riding.shape == separate.shape == (2, 1, query.shape[-1])
-    assert torch.allclose(riding, separate, atol=1e-5)
