@@ -116,15 +116,15 @@ def evaluate_base(out: Path, episodes: int) -> None:
     (episode seeds from EVAL_SEED; one run over all twelve would draw each task's flow noise after
     the tasks before it), once per task, base and episode count."""
     checkpoint, base = trained_base()
+    steps = json.loads((checkpoint / "provenance.json").read_text())["train_steps"]
     done = {(r["task"], base_of(r), r["episodes"]) for r in rows(BASE_RESULTS)}
     for task in BASE_TASKS:
         if (task, base["sha256"], episodes) in done:
             continue
         success = evaluate(checkpoint, out / "base-eval" / f"{task}-{base['sha256']}", "none", 0.0, episodes,
                            EVAL_SEED, (task,))["success"][task]  # fmt: skip
-        provenance = json.loads((checkpoint / "provenance.json").read_text())
         append(BASE_RESULTS, {"task": task, "success": success, "episodes": episodes,
-                              "train_steps": provenance["train_steps"], "train_flags": VARIANTS[BASE_VARIANT],
+                              "train_steps": steps, "train_flags": VARIANTS[BASE_VARIANT],
                               "base": base, "train_commit": base["commit"], "commit": git_commit()})  # fmt: skip
         print(f"base {task}: {success:.0f}%", flush=True)
 

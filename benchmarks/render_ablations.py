@@ -98,8 +98,9 @@ def base_table(rows: list[dict]) -> str:
     bases = sorted({base_of(r) for r in rows}, key=lambda b: b != FIRST_BASE)
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     success = {(r["task"], base_of(r)): r["success"] for r in rows}
+    steps = {base_of(r): r["train_steps"] for r in rows}
     lines = [
-        "| task | " + " | ".join(f"{base_name(b)}, {rows[0]['train_steps']} steps" for b in bases) + " |",
+        "| task | " + " | ".join(f"{base_name(b)}, {steps[b]} steps" for b in bases) + " |",
         "|---" * (len(bases) + 1) + "|",
     ]
     for task in tasks:

@@ -63,13 +63,14 @@ def suffix_block_mask(horizon: int, chunk_len: int, chunk_causal: bool) -> Tenso
     return make_att_2d_masks(torch.ones(1, horizon, dtype=torch.bool), starts[None])[0]
 
 
-def suffix_attention_mask(context_pad: Tensor, suffix_mask: Tensor) -> Tensor:
-    """(B, H, L + H) bool: action token h may see every valid context entry and the suffix
-    tokens allowed by `suffix_mask` (H, H). The context (prefix and committed thoughts,
-    `context_pad` (B, L)) never sees the actions: it is already in the cache."""
-    batch, horizon = context_pad.shape[0], suffix_mask.shape[0]
-    to_context = context_pad[:, None, :].expand(-1, horizon, -1)
-    return torch.cat([to_context, suffix_mask.expand(batch, -1, -1)], dim=2)
+def after_context_mask(context_pad: Tensor, block: Tensor) -> Tensor:
+    """(B, m, L + m) bool for m new tokens after a cached context: each sees every valid context
+    entry (`context_pad` (B, L)) and the new tokens `block` (m, m) allows. The context never sees
+    the new tokens: it is already in the cache. The action expert's suffix uses the chunk-causal
+    `suffix_block_mask`; appended thoughts and queries a causal block (each sees the ones before)."""
+    batch, count = context_pad.shape[0], block.shape[0]
+    to_context = context_pad[:, None, :].expand(-1, count, -1)
+    return torch.cat([to_context, block.expand(batch, -1, -1)], dim=2)
 
 
 def prefix_attention_mask(pad: Tensor) -> Tensor:
@@ -77,14 +78,6 @@ def prefix_attention_mask(pad: Tensor) -> Tensor:
     (`embed_prefix`'s att_masks are all 0): every valid token sees every valid token. What
     `make_att_2d_masks` gives for it, without its cumsums (see `suffix_block_mask`)."""
     return pad[:, None, :] & pad[:, :, None]
-
-
-def append_attention_mask(context_pad: Tensor, count: int) -> Tensor:
-    """(B, m, L + m) bool for m = `count` tokens appended after the context, each its own block:
-    token j sees the valid context, the new tokens before it and itself."""
-    causal = torch.ones(count, count, dtype=torch.bool, device=context_pad.device).tril()
-    to_context = context_pad[:, None, :].expand(-1, count, -1)
-    return torch.cat([to_context, causal.expand(context_pad.shape[0], -1, -1)], dim=2)
 
 
 @dataclass
@@ -230,7 +223,8 @@ class CRModel(PI05Pytorch):
         committed to the cache, except the last with read_last=True (a slot query, which only
         reads). Returns their final hidden states (B, m, D)."""
         batch, count = embeds.shape[:2]
-        mask = append_attention_mask(context.pad, count)
+        causal = torch.ones(count, count, dtype=torch.bool, device=embeds.device).tril()
+        mask = after_context_mask(context.pad, causal)
         positions = context.next_position + torch.arange(count, device=embeds.device)
         kept = count - int(read_last)
         hidden = self.gemma_pass(self.vlm, embeds, mask, positions, context.cache, commit=kept)
@@ -301,7 +295,7 @@ class CRModel(PI05Pytorch):
         over the committed thoughts only with `expert_reads_prefix=false`."""
         suffix_embs, _, _, adarms_cond = self.embed_suffix(x_t, time)
         seen = context.pad if self.config.expert_reads_prefix else context.thoughts_only()
-        mask = suffix_attention_mask(seen, self._suffix_mask)
+        mask = after_context_mask(seen, self._suffix_mask)
         horizon = self._suffix_mask.shape[0]
         position_ids = context.next_position + torch.arange(horizon, device=x_t.device)
         suffix_out = self.gemma_pass(

@@ -8,9 +8,8 @@ from tiny import IMAGE, tiny_batch, tiny_config
 from lerobot_policy_cr.modeling_cr import (
     CRPolicy,
     action_block_starts,
-    append_attention_mask,
+    after_context_mask,
     prefix_attention_mask,
-    suffix_attention_mask,
     suffix_block_mask,
 )
 
@@ -18,7 +17,7 @@ from lerobot_policy_cr.modeling_cr import (
 def test_chunk_causal_mask_h8_c2():
     assert action_block_starts(8, 2, chunk_causal=True).tolist() == [1, 0, 1, 0, 1, 0, 1, 0]
     context_pad = torch.tensor([[True, True, False, True]])  # prefix token 2 is padding
-    mask = suffix_attention_mask(context_pad, suffix_block_mask(8, 2, chunk_causal=True))
+    mask = after_context_mask(context_pad, suffix_block_mask(8, 2, chunk_causal=True))
     c = [1, 1, 0, 1]
     expected = torch.tensor(
         [
@@ -39,7 +38,7 @@ def test_chunk_causal_mask_h8_c2():
 def test_no_chunk_mask_is_one_block():
     assert action_block_starts(8, 2, chunk_causal=False).tolist() == [1, 0, 0, 0, 0, 0, 0, 0]
     context_pad = torch.tensor([[True, False, True]])
-    mask = suffix_attention_mask(context_pad, suffix_block_mask(8, 2, chunk_causal=False))
+    mask = after_context_mask(context_pad, suffix_block_mask(8, 2, chunk_causal=False))
     expected = torch.tensor([[1, 0, 1] + [1] * 8] * 8, dtype=torch.bool)
     assert torch.equal(mask[0], expected)
 
@@ -54,7 +53,8 @@ def test_prefix_mask_is_one_bidirectional_block_of_its_valid_tokens():
 def test_appended_tokens_are_causal_after_the_valid_context():
     context_pad = torch.tensor([[True, False, True]])
     expected = torch.tensor([[1, 0, 1, 1, 0, 0], [1, 0, 1, 1, 1, 0], [1, 0, 1, 1, 1, 1]], dtype=torch.bool)
-    assert torch.equal(append_attention_mask(context_pad, 3)[0], expected)
+    causal = torch.ones(3, 3, dtype=torch.bool).tril()
+    assert torch.equal(after_context_mask(context_pad, causal)[0], expected)
 
 
 def test_the_compiled_passes_build_no_mask_from_a_cumsum():
