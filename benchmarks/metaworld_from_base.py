@@ -8,9 +8,10 @@ the base's), evaluate it with stock lerobot-eval at `none` and the graded `posit
 strengths on two sets of episode seeds (`EVAL_SEEDS`: most of a seed's paired difference in the
 from-scratch grid was which episodes succeeded; the renderer averages a cell's sets), and append
 one row to FROM_BASE_RESULTS naming the base (the committed one, `metaworld_base.BASE_DIR`: its
-path, training commit and weights hash; a cell is done only for the base its row names). Then the second tier
-(`SECOND_TIER`), paired against full. `--calibrate-latent` fine-tunes full at each latent size of
-`LATENT_DIMS` (rows to LATENT_CALIBRATION), to fix `LATENT_DIM`.
+path, training commit and weights hash; a cell is done only for the base its row names). The
+interface choices (`INTERFACE_CHOICES`) come first, then the pairs, then the second tier
+(`SECOND_TIER`), each paired against full. `--calibrate-latent` fine-tunes full at each latent
+size of `LATENT_DIMS` (rows to LATENT_CALIBRATION), to fix `LATENT_DIM`.
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_from_base.py --out outputs/from_base --seeds 1,3,5
     python benchmarks/metaworld_from_base.py --calibrate-latent --seeds 1
@@ -40,6 +41,13 @@ LATENT_DIM = 4
 SECOND_TIER = ("no_gaussian_latent", "no_self_verification")
 PAIRED_SEEDS = SEEDS[:9]  # at least nine pairs of the evidence pair
 SECOND_TIER_SEEDS = SEEDS[:6]
+# The two interface choices that d_z < D reopens (issue 28 item 2), the paper's side of each
+# against full's default: L_wae shaping tau (the paper as written, against full's sg(tau)), and
+# PyTorch's init of q_phi / p_psi (against the near-identity init, which at d_z = 4 < D is a
+# rank-4 projection, no longer the identity). Paired against full on two seeds at `none` and the
+# first graded strength, both episode sets; run before the pairs, since they decide what full is.
+INTERFACE_CHOICES = ("wae_into_tau", "random_wae_init")
+INTERFACE_SEEDS = SEEDS[:2]
 # Episode seeds of every cell, each set 20 episodes per task; away from every recording seed
 # (demos 0-2044, held-out 100000+, base 200000+).
 EVAL_SEEDS = (5000, 6000)
@@ -55,12 +63,13 @@ def run_name(variant: str, latent_dim: int) -> str:
 
 
 def grid_cells() -> list[tuple[str, int, str, float, int]]:
-    """(variant, seed, perturbation, strength, eval_seed): the evidence pair seed by seed, then
-    the second tier on its seeds."""
+    """(variant, seed, perturbation, strength, eval_seed): the interface choices, the evidence
+    pair seed by seed, then the second tier on its seeds."""
     shifts = [(*shift, e) for shift in graded_shifts() for e in EVAL_SEEDS]
+    choices = [(v, s, *shift) for s in INTERFACE_SEEDS for v in INTERFACE_CHOICES for shift in shifts[:4]]
     pair = [(v, s, *shift) for s in PAIRED_SEEDS for v in EVIDENCE for shift in shifts]
     second = [(v, s, *shift) for s in SECOND_TIER_SEEDS for v in SECOND_TIER for shift in shifts]
-    return pair + second
+    return choices + pair + second
 
 
 def run_cell(out, base, variant, seed, perturbation, strength, eval_seed, latent_dim, steps, episodes):
@@ -121,7 +130,7 @@ def main():
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per task and eval seed")
     parser.add_argument("--expert-episodes", type=int, default=15, help="recorded per task")
-    parser.add_argument("--variants", default=",".join((*EVIDENCE, *SECOND_TIER)))
+    parser.add_argument("--variants", default=",".join((*INTERFACE_CHOICES, *EVIDENCE, *SECOND_TIER)))
     parser.add_argument("--seeds", default=",".join(map(str, PAIRED_SEEDS)))
     parser.add_argument("--calibrate-latent", action="store_true", help=f"full CR at d_z in {LATENT_DIMS}")
     args = parser.parse_args()

@@ -373,7 +373,11 @@ def render_all(readme: Path = README) -> str:
         all_rows = read_rows(FROM_BASE_RESULTS)
         for section, first in (("from_base", False), ("from_first_base", True)):
             rows = merge_eval_seeds([r for r in all_rows if (base_of(r) == FIRST_BASE) == first])
-            tables = "\n\n".join([success_table(rows), paired_differences(rows), episode_noise(rows)])
+            others = [v for v in dict.fromkeys(r["variant"] for r in rows) if v not in EVIDENCE]
+            against_full = [paired_differences(rows, v, CANDIDATE, target=None) for v in others]
+            tables = "\n\n".join(
+                [success_table(rows), paired_differences(rows), episode_noise(rows), *against_full]
+            )
             if not first:
                 robustness_curve(rows, FROM_BASE_RESULTS.with_suffix(".png"))
             write_section(readme, section, tables)
