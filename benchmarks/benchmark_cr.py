@@ -20,7 +20,7 @@ use_thoughts=false and use_chunk_causal_mask=false, whose modules are exactly π
 tests check key and shape parity at the π0.5 sizes).
 With `--compile` both models run eager and compiled (`compile_model=true`: CR's training pass,
 teacher pass and sampler; π0.5's `forward` and `sample_actions` wrapped as LeRobot's `PI05Pytorch`
-wraps them), inference at batch 1 and a training step, each pair timed in turns; the first call
+wraps them, both traced by `modeling_cr.compiled`), inference at batch 1 and a training step, each pair timed in turns; the first call
 compiles. It does so in each of the three fine-tuning recipes (`RECIPES`: full, expert-only with
 `train_expert_only=true`, LoRA at LeRobot's default targets and rank), both models alike.
 Writes the table to stdout and everything to --output (JSON).
@@ -44,7 +44,7 @@ from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, PI05Po
 
 from lerobot_policy_cr import CRConfig
 from lerobot_policy_cr.adapters import add_adapter, default_targets
-from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy
+from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy, compiled
 
 SIZES = {  # variant, image px, prompt tokens
     "tiny": ("gemma_tiny", 32, 48),
@@ -119,10 +119,11 @@ class Pi05Baseline:
         self.model.to(config.device)
         self.forward = PI05Pytorch.forward.__get__(self.model)
         self.sample_actions = PI05Pytorch.sample_actions.__get__(self.model)
-        if config.compile_model:  # what PI05Pytorch.__init__ does with compile_model=true
+        if config.compile_model:  # what PI05Pytorch.__init__ does with compile_model=true, traced as
+            # CR's passes are (`compiled`): checkpointed, LeRobot's π0.5 graph-breaks in its image embedding
             torch.set_float32_matmul_precision("high")
-            self.forward = torch.compile(self.forward, mode=config.compile_mode)
-            self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
+            self.forward = compiled(self.forward, config.compile_mode)
+            self.sample_actions = compiled(self.sample_actions, config.compile_mode)
         self.optimizer = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=1e-5)
 
     def add_lora(self) -> None:

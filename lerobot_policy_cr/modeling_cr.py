@@ -334,6 +334,17 @@ class CRModel(PI05Pytorch):
         return actions, thoughts
 
 
+def compiled(function, mode: str):
+    """torch.compile(function, mode=mode), traced so that a checkpoint region may keep a forward
+    side effect. With `gradient_checkpointing=true` π0.5 embeds images inside a checkpoint region,
+    and transformers' vision tower there records its outputs by setting a context variable;
+    dynamo breaks the graph at such a side effect unless it is told not to replay it when
+    backward recomputes the region. The recomputation needs none of it (only tensors flow out of
+    CR's and π0.5's checkpointed regions), so every pass stays one graph."""
+    patch = torch._dynamo.config.patch(skip_fwd_side_effects_in_bwd_under_checkpoint=True)
+    return patch(torch.compile(function, mode=mode))
+
+
 class CRPolicy(PI05Policy):
     """The `cr` policy: a student `CRModel` (`model`), its EMA teacher (`teacher`, built when
     training starts) and the curriculum's step counter (`training_step`, advanced by `update()`).
@@ -387,12 +398,10 @@ class CRPolicy(PI05Policy):
         policy, not on `model`, so the teacher (a deep copy of `model`) never runs the student's.
         The teacher's pass (`act_from_codes`) is compiled the same way when the teacher is built.
         The curriculum compiles one graph per number of active slots and pass; the last stage's
-        are reused from then on. With `gradient_checkpointing=true` π0.5's checkpointed image embedding breaks
-        the graph: transformers records the vision tower's outputs by a side effect, which
-        dynamo refuses inside a checkpoint region (unavoidable here, the rest stays compiled)."""
+        are reused from then on, with `gradient_checkpointing=true` too (`compiled`)."""
         torch.set_float32_matmul_precision("high")
-        self._student_pass = torch.compile(self.model.forward, mode=self.config.compile_mode)
-        self._sample_actions = torch.compile(self.model.sample_actions, mode=self.config.compile_mode)
+        self._student_pass = compiled(self.model.forward, self.config.compile_mode)
+        self._sample_actions = compiled(self.model.sample_actions, self.config.compile_mode)
 
     # ------------------------------------------------------------------ training
     def get_optim_params(self):
@@ -414,7 +423,7 @@ class CRPolicy(PI05Policy):
             self.teacher, self._ema = teacher, ema
             self._teacher_pass = teacher.act_from_codes
             if self.config.compile_model:  # as the student's pass: one graph per curriculum stage
-                self._teacher_pass = torch.compile(teacher.act_from_codes, mode=self.config.compile_mode)
+                self._teacher_pass = compiled(teacher.act_from_codes, self.config.compile_mode)
             student_vlm, teacher_vlm = (m.paligemma_with_expert.paligemma for m in (self.model, teacher))
             self._teacher_shares_prefix = all(
                 s is t for s, t in zip(student_vlm.parameters(), teacher_vlm.parameters(), strict=True)

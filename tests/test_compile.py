@@ -51,9 +51,14 @@ def test_compiled_sampling_equals_eager_and_compiles_once(mode):
         assert graphs() - before == 1  # one graph (no break), compiled by the first call only
 
 
-def test_compiled_training_step_equals_eager_and_stops_recompiling_at_the_last_stage():
+@pytest.mark.parametrize("checkpointing", [False, True])
+def test_compiled_training_step_equals_eager_and_stops_recompiling_at_the_last_stage(checkpointing):
+    """Checkpointed too: π0.5's checkpointed image embedding holds a side effect that would break
+    the graph into a frame per function and recompile them up to dynamo's limit (`compiled`)."""
     torch._dynamo.reset()
-    eager, compiled = eager_and_compiled(thought_curriculum_steps=(1, 2))
+    eager, compiled = eager_and_compiled(
+        thought_curriculum_steps=(1, 2), gradient_checkpointing=checkpointing
+    )
     new_graphs = []
     for step in range(3):  # slots 0, 1, 1: the curriculum's two stages, then its last again
         batch = tiny_batch(eager.config, batch_size=2, seed=step)
