@@ -44,10 +44,11 @@ SECOND_TIER_SEEDS = SEEDS[:6]
 # The two interface choices that d_z < D reopens (issue 28 item 2), the paper's side of each
 # against full's default: L_wae shaping tau (the paper as written, against full's sg(tau)), and
 # PyTorch's init of q_phi / p_psi (against the near-identity init, which at d_z = 4 < D is a
-# rank-4 projection, no longer the identity). Paired against full on two seeds at `none` and the
-# first graded strength, both episode sets; run before the pairs, since they decide what full is.
+# rank-4 projection, no longer the identity). Paired against full on three seeds (at two, a 95 % t
+# interval is ±12.7 s / sqrt(2) and holds 0 at any spread seen here) at `none` and the first graded
+# strength, both episode sets; run before the pairs, since they decide what full is.
 INTERFACE_CHOICES = ("wae_into_tau", "random_wae_init")
-INTERFACE_SEEDS = SEEDS[:2]
+INTERFACE_SEEDS = SEEDS[:3]
 # Episode seeds of every cell, each set 20 episodes per task; away from every recording seed
 # (demos 0-2044, held-out 100000+, base 200000+).
 EVAL_SEEDS = (5000, 6000)
