@@ -205,7 +205,8 @@ def episode_noise(rows: list[dict], candidate: str = CANDIDATE, reference: str =
         shares.append(f"{shift} {np.mean(within) / np.var(means, ddof=1):.2f}")
     return (
         f"Episode noise in the paired differences (the episodes' variance of a seed's mean difference, "
-        f"averaged over seeds, over the variance of the per-seed differences): {'; '.join(shares)}."
+        f"averaged over seeds, over the variance of the per-seed differences): "
+        f"{'; '.join(shares) or 'none before two pairs'}."
     )
 
 
