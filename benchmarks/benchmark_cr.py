@@ -20,8 +20,8 @@ use_thoughts=false and use_chunk_causal_mask=false, whose modules are exactly π
 tests check key and shape parity at the π0.5 sizes).
 With `--compile` both models run eager and compiled (`compile_model=true`: CR's training pass,
 teacher pass and sampler; π0.5's `forward` and `sample_actions` wrapped as LeRobot's `PI05Pytorch`
-wraps them, both traced by `modeling_cr.compiled`), inference at batch 1 and a training step, each pair timed in turns; the first call
-compiles. It does so in each of the three fine-tuning recipes (`RECIPES`: full, expert-only with
+wraps them, both traced by `modeling_cr.compiled`), inference at batch 1 and a training step,
+each pair timed in turns; the first call compiles. It does so in each of the three fine-tuning recipes (`RECIPES`: full, expert-only with
 `train_expert_only=true`, LoRA at LeRobot's default targets and rank), both models alike.
 Writes the table to stdout and everything to --output (JSON).
 """
