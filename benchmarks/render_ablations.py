@@ -38,6 +38,8 @@ from scipy import stats
 from lerobot_policy_cr.envs.configuration_metaworld import GRADED
 
 README = Path(__file__).resolve().parent / "README.md"
+ROOT_README = README.parents[1] / "README.md"  # its results summary holds the grids side by side
+GRIDS_FIGURE = EVIDENCE_RESULTS.with_name("metaworld_grids.png")
 REFERENCE, CANDIDATE = EVIDENCE
 TARGET_HALF_WIDTH = 6.0  # points: issue 20's precision for the paired difference
 
@@ -143,6 +145,19 @@ def seeds_for(differences: list[float], half_width: float) -> str:
     return str(n)
 
 
+def pairs(cells: dict, candidate: str, reference: str, shift: str) -> tuple[list[float], list[float]]:
+    """(reference's values, candidate − reference) over the seeds both have at `shift`."""
+    ours, theirs = cells.get((candidate, shift), {}), cells.get((reference, shift), {})
+    seeds = sorted(set(ours) & set(theirs))
+    return [theirs[s] for s in seeds], [ours[s] - theirs[s] for s in seeds]
+
+
+def interval_text(differences: list[float], digits: int = 1) -> str:
+    """ "[low, high]" of the 95 % t interval of the mean difference; "–" from one seed."""
+    mean, half = ci95(differences)
+    return "–" if np.isnan(half) else f"[{mean - half:+.{digits}f}, {mean + half:+.{digits}f}]"
+
+
 def paired_differences(
     rows: list[dict],
     candidate: str = CANDIDATE,
@@ -162,21 +177,37 @@ def paired_differences(
         "|---|---|---|---|---|---|" + ("---|" if target is not None else ""),
     ]
     for shift in shifts:
-        ours, theirs = cells.get((candidate, shift), {}), cells.get((reference, shift), {})
-        seeds = sorted(set(ours) & set(theirs))
-        if not seeds:
+        theirs, differences = pairs(cells, candidate, reference, shift)
+        if not differences:
             continue
-        differences = [ours[s] - theirs[s] for s in seeds]
-        mean, half = ci95(differences)
         d = digits
-        interval = "–" if np.isnan(half) else f"[{mean - half:+.{d}f}, {mean + half:+.{d}f}]"
         lines.append(
-            f"| {shift} | {np.mean([theirs[s] for s in seeds]):.{d}f} | {mean:+.{d}f} | {interval} | "
-            f"{len(seeds)} | "
+            f"| {shift} | {np.mean(theirs):.{d}f} | {np.mean(differences):+.{d}f} | "
+            f"{interval_text(differences, d)} | {len(differences)} | "
             + ", ".join(f"{x:+.{d}f}" for x in differences)
             + " |"
             + (f" {seeds_for(differences, target)} |" if target is not None else "")
         )
+    return "\n".join(lines)
+
+
+def side_by_side(grids: dict[str, list[dict]], candidate: str = CANDIDATE, reference: str = REFERENCE) -> str:
+    """Markdown: per shift, each grid's (title -> rows) reference success and paired difference
+    candidate − reference with its 95 % interval and seed count, a pair of columns per grid."""
+    cells = {title: by_cell(rows) for title, rows in grids.items()}
+    shifts = list(dict.fromkeys(s for c in cells.values() for _, s in c))
+    head = "".join(f" {t}: {reference} | {candidate} − {reference}, 95 % CI (seeds) |" for t in grids)
+    lines = ["| shift |" + head, "|---|" + "---|---|" * len(grids)]
+    for shift in shifts:
+        row = f"| {shift} |"
+        for c in cells.values():
+            theirs, differences = pairs(c, candidate, reference, shift)
+            if not differences:
+                row += " – | – |"
+                continue
+            interval = f" {interval_text(differences)}" if len(differences) > 1 else ""
+            row += f" {np.mean(theirs):.1f} | {np.mean(differences):+.1f}{interval} ({len(differences)}) |"
+        lines.append(row)
     return "\n".join(lines)
 
 
@@ -210,14 +241,13 @@ def episode_noise(rows: list[dict], candidate: str = CANDIDATE, reference: str =
     )
 
 
-def robustness_curve(rows: list[dict], figure_path: Path) -> Path:
-    """Success against the graded shift's strength (`none` is strength 0): one line and 95 % CI
-    band per variant."""
+def draw_curves(axis, rows: list[dict], title: str) -> None:
+    """Success against the graded shift's strength (`none` is strength 0) on `axis`: one line
+    and 95 % CI band per variant."""
     graded = [r for r in rows if r["perturbation"] in ("none", *GRADED)]
     series = defaultdict(lambda: defaultdict(list))
     for row in graded:
         series[row["variant"]][row["strength"]].append(row["overall_success"])
-    figure, axis = plt.subplots(figsize=(5.5, 3.5))
     for variant, points in series.items():
         strengths = sorted(points)
         means, halves = zip(*(ci95(points[s]) for s in strengths), strict=True)
@@ -226,11 +256,18 @@ def robustness_curve(rows: list[dict], figure_path: Path) -> Path:
         (line,) = axis.plot(strengths, means, marker="o", label=f"{variant} (n={'-'.join(map(str, counts))})")
         low, high = np.clip(means - halves, 0, 100), np.clip(means + halves, 0, 100)
         axis.fill_between(strengths, low, high, color=line.get_color(), alpha=0.2)
-    axis.set_xlabel("position shift strength s (start range widened by s × its width per side)")
-    axis.set_ylabel("success (%), mean and 95 % CI")
-    axis.set_title("Meta-World (3 tasks): success under graded position shifts")
+    axis.set_title(title)
     axis.set_ylim(0, 100)
     axis.legend(fontsize=8)
+
+
+def robustness_curve(grids: dict[str, list[dict]], figure_path: Path) -> Path:
+    """One panel of `draw_curves` per grid (title -> rows), side by side on one y axis."""
+    figure, axes = plt.subplots(1, len(grids), figsize=(5.5 * len(grids), 3.5), sharey=True, squeeze=False)
+    for axis, (title, rows) in zip(axes[0], grids.items(), strict=True):
+        draw_curves(axis, rows, title)
+    axes[0][0].set_ylabel("success (%), mean and 95 % CI")
+    figure.supxlabel("position shift strength s (start range widened by s × its width per side)", fontsize=10)
     figure.savefig(figure_path, dpi=120, bbox_inches="tight")
     plt.close(figure)
     return figure_path
@@ -349,13 +386,16 @@ def write_section(readme: Path, name: str, text: str) -> None:
     readme.write_text(f"{head}{begin}\n{text}\n{end}{rest.split(end, 1)[1]}")
 
 
-def render_all(readme: Path = README) -> str:
-    """Every table and plot of the grids that have results, written into readme's sections."""
-    written = []
+def render_all(readme: Path = README, root_readme: Path = ROOT_README) -> str:
+    """Every table and plot of the grids that have results, written into readme's sections (and
+    the two evidence grids side by side into root_readme's too)."""
+    written, grids = [], {}
     if EVIDENCE_RESULTS.exists():
-        rows = read_rows(EVIDENCE_RESULTS)
+        rows = grids["from scratch"] = read_rows(EVIDENCE_RESULTS)
         tables = "\n\n".join([success_table(rows), paired_differences(rows), episode_noise(rows)])
-        robustness_curve(rows, EVIDENCE_RESULTS.with_suffix(".png"))
+        robustness_curve(
+            {"Meta-World (3 tasks), trained from scratch": rows}, EVIDENCE_RESULTS.with_suffix(".png")
+        )
         write_section(readme, "evidence", tables)
         written.append(tables)
     if COMPANION.exists():
@@ -380,9 +420,21 @@ def render_all(readme: Path = README) -> str:
                 [success_table(rows), paired_differences(rows), episode_noise(rows), *against_full]
             )
             if not first:
-                robustness_curve(rows, FROM_BASE_RESULTS.with_suffix(".png"))
+                grids["from the base"] = rows
             write_section(readme, section, tables)
             written.append(tables)
+    if len(grids) == 2:
+        both = side_by_side(grids)
+        robustness_curve(  # the pair only: the from-base grid's other variants have their tables
+            {
+                f"Meta-World (3 tasks), {t}": [r for r in rows if r["variant"] in EVIDENCE]
+                for t, rows in grids.items()
+            },
+            GRIDS_FIGURE,
+        )
+        for target in (readme, root_readme):
+            write_section(target, "grids", both)
+        written.append(both)
     if LATENT_CALIBRATION.exists():
         latent = success_table(
             [r | {"variant": f"full d_z={r['latent_dim']}"} for r in read_rows(LATENT_CALIBRATION)]

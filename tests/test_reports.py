@@ -77,6 +77,26 @@ def test_paired_difference_is_a_t_interval_over_the_seeds_both_variants_have():
     assert lines[2] == "| none | 40.0 | +10.0 | [-14.8, +34.8] | 3 | +10.0, +0.0, +20.0 | 14 |"
 
 
+def test_grids_side_by_side_pair_each_grid_on_its_own_seeds():
+    from render_ablations import side_by_side
+
+    scratch = grid_rows([("pi05_like", 1, "none", 0.0, 50.0), ("full", 1, "none", 0.0, 60.0),
+                         ("pi05_like", 2, "none", 0.0, 40.0), ("full", 2, "none", 0.0, 40.0),
+                         ("pi05_like", 3, "none", 0.0, 30.0), ("full", 3, "none", 0.0, 50.0),
+                         ("pi05_like", 1, "position_widened", 0.2, 20.0)])  # fmt: skip
+    base = grid_rows([("pi05_like", 1, "none", 0.0, 80.0), ("full", 1, "none", 0.0, 75.0),
+                      ("pi05_like", 1, "position_widened", 0.2, 70.0), ("full", 1, "position_widened", 0.2, 72.5),
+                      ("full", 2, "position_widened", 0.2, 99.0)])  # fmt: skip
+    lines = side_by_side({"from scratch": scratch, "from the base": base}).splitlines()
+    assert lines[0] == (
+        "| shift | from scratch: pi05_like | full − pi05_like, 95 % CI (seeds) |"
+        " from the base: pi05_like | full − pi05_like, 95 % CI (seeds) |"
+    )
+    # from scratch at none: +10, 0, +20 (the paired-difference test's numbers); one seed: no interval
+    assert lines[2] == "| none | 40.0 | +10.0 [-14.8, +34.8] (3) | 80.0 | -5.0 (1) |"
+    assert lines[3] == "| widened 0.2 | – | – | 70.0 | +2.5 (1) |"  # full from scratch lacks 0.2
+
+
 def test_episode_noise_is_the_episode_variance_of_a_seed_mean_over_the_per_seed_variance():
     from render_ablations import episode_noise
 
@@ -98,7 +118,7 @@ def test_robustness_curve_and_sections_are_written(tmp_path):
 
     rows = grid_rows([(v, s, p, x, 10.0 * s + x * 10) for v in ("full", "pi05_like") for s in (1, 2)
                       for p, x in (("none", 0.0), ("position_widened", 0.1), ("position_widened", 0.3))])  # fmt: skip
-    assert robustness_curve(rows, tmp_path / "curve.png").stat().st_size > 0
+    assert robustness_curve({"a": rows, "b": rows[:3]}, tmp_path / "curve.png").stat().st_size > 0
     readme = tmp_path / "README.md"
     readme.write_text("# head\n<!-- evidence -->\nold\n<!-- /evidence -->\ntail\n")
     write_section(readme, "evidence", "| new |")
