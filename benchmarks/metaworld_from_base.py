@@ -9,9 +9,9 @@ strengths on two sets of episode seeds (`EVAL_SEEDS`: most of a seed's paired di
 from-scratch grid was which episodes succeeded; the renderer averages a cell's sets), and append
 one row to FROM_BASE_RESULTS naming the base (the committed one, `metaworld_base.BASE_DIR`: its
 path, training commit and weights hash; a cell is done only for the base its row names). The
-interface choices (`INTERFACE_CHOICES`) come first, then the pairs, then the second tier
-(`SECOND_TIER`), each paired against full. `--calibrate-latent` fine-tunes full at each latent
-size of `LATENT_DIMS` (rows to LATENT_CALIBRATION), to fix `LATENT_DIM`.
+interface choices (`INTERFACE_CHOICES`, beside full on their seeds) come first, then the pairs,
+then the second tier (`SECOND_TIER`), each paired against full. `--calibrate-latent` fine-tunes
+full at each latent size of `LATENT_DIMS` (rows to LATENT_CALIBRATION), to fix `LATENT_DIM`.
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_from_base.py --out outputs/from_base --seeds 1,3,5
     python benchmarks/metaworld_from_base.py --calibrate-latent --seeds 1
@@ -42,13 +42,16 @@ SECOND_TIER = ("no_gaussian_latent", "no_self_verification")
 PAIRED_SEEDS = SEEDS[:9]  # at least nine pairs of the evidence pair
 SECOND_TIER_SEEDS = SEEDS[:6]
 # The two interface choices that d_z < D reopens (issue 28 item 2), the paper's side of each
-# against full's default: L_wae shaping tau (the paper as written, against full's sg(tau)), and
-# PyTorch's init of q_phi / p_psi (against the near-identity init, which at d_z = 4 < D is a
-# rank-4 projection, no longer the identity). Paired against full on three seeds (at two, a 95 % t
-# interval is ±12.7 s / sqrt(2) and holds 0 at any spread seen here) at `none` and the first graded
-# strength, both episode sets; run before the pairs, since they decide what full is.
-INTERFACE_CHOICES = ("wae_into_tau", "random_wae_init")
-INTERFACE_SEEDS = SEEDS[:3]
+# against full's default, with the seeds each is paired against full on: L_wae shaping tau (the
+# paper as written, against full's sg(tau)), and PyTorch's init of q_phi / p_psi (against the
+# near-identity init, which at d_z = 4 < D is a rank-4 projection, no longer the identity). At
+# `none` and the first graded strength, both episode sets; run before the pairs, since they decide
+# what full is. Three seeds each first (at two, a 95 % t interval is ±12.7 s / sqrt(2) and holds 0
+# at any spread seen here). At three, wae_into_tau − full was negative on every seed at both
+# shifts, its intervals holding 0 by 1.2-1.5 points ([-21.5, +1.5] and [-22.3, +1.2]); the
+# default at pi0.5 size hangs on it (issue 28: a departure from the paper stays only where the
+# grid shows it helps), so it takes six.
+INTERFACE_CHOICES = {"wae_into_tau": SEEDS[:6], "random_wae_init": SEEDS[:3]}
 # Episode seeds of every cell, each set 20 episodes per task; away from every recording seed
 # (demos 0-2044, held-out 100000+, base 200000+).
 EVAL_SEEDS = (5000, 6000)
@@ -64,13 +67,16 @@ def run_name(variant: str, latent_dim: int) -> str:
 
 
 def grid_cells() -> list[tuple[str, int, str, float, int]]:
-    """(variant, seed, perturbation, strength, eval_seed): the interface choices, the evidence
-    pair seed by seed, then the second tier on its seeds."""
+    """(variant, seed, perturbation, strength, eval_seed), each once: the interface choices with
+    full on their seeds, the evidence pair seed by seed, then the second tier on its seeds."""
     shifts = [(*shift, e) for shift in graded_shifts() for e in EVAL_SEEDS]
-    choices = [(v, s, *shift) for s in INTERFACE_SEEDS for v in INTERFACE_CHOICES for shift in shifts[:4]]
+    paired = {"full": set().union(*INTERFACE_CHOICES.values())} | INTERFACE_CHOICES
+    choices = [
+        (v, s, *shift) for s in SEEDS for v, seeds in paired.items() if s in seeds for shift in shifts[:4]
+    ]
     pair = [(v, s, *shift) for s in PAIRED_SEEDS for v in EVIDENCE for shift in shifts]
     second = [(v, s, *shift) for s in SECOND_TIER_SEEDS for v in SECOND_TIER for shift in shifts]
-    return choices + pair + second
+    return list(dict.fromkeys(choices + pair + second))
 
 
 def run_cell(out, base, variant, seed, perturbation, strength, eval_seed, latent_dim, steps, episodes):

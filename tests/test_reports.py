@@ -231,6 +231,23 @@ def test_libero_pro_table_has_the_paper_layout_and_suite_means_of_complete_suite
     assert cells[-1] == "67.0"
 
 
+def test_from_base_grid_runs_each_cell_once_the_interface_choices_first_beside_full():
+    from metaworld_from_base import EVAL_SEEDS, INTERFACE_CHOICES, PAIRED_SEEDS, grid_cells
+
+    cells = grid_cells()
+    assert len(set(cells)) == len(cells)
+    first_pair = next(i for i, c in enumerate(cells) if c[0] == "pi05_like")
+    choices = cells[:first_pair]
+    assert {c[0] for c in choices} == {"full", *INTERFACE_CHOICES}
+    for variant, seeds in INTERFACE_CHOICES.items():
+        for seed in seeds:  # none and the first graded strength, both episode sets, and full's too
+            mine = [c[2:] for c in choices if c[:2] == (variant, seed)]
+            assert len(mine) == 2 * len(EVAL_SEEDS) and {e for *_, e in mine} == set(EVAL_SEEDS)
+            assert set(mine) <= {c[2:] for c in choices if c[:2] == ("full", seed)}
+    pairs = {c for c in cells if c[0] in ("pi05_like", "full")}
+    assert {c[1] for c in pairs} == set(PAIRED_SEEDS)
+
+
 def test_eval_seed_sets_are_averaged_per_cell_and_partial_cells_wait():
     from render_ablations import merge_eval_seeds
 
