@@ -113,10 +113,16 @@ def base_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def by_strength(rows: list[dict]) -> list[dict]:
+    """rows in order of their shift's strength (`none` is 0), in file order within one."""
+    return sorted(rows, key=lambda r: r["strength"])
+
+
 def by_cell(rows: list[dict], field: str = "overall_success") -> dict[tuple[str, str], dict[int, float]]:
-    """(variant, shift name) -> {seed: the row's `field`} (overall success, %, by default)."""
+    """(variant, shift name) -> {seed: the row's `field`} (overall success, %, by default), the
+    shifts in order of strength."""
     cells = defaultdict(dict)
-    for row in rows:
+    for row in by_strength(rows):
         cells[(row["variant"], shift_name(row["perturbation"], row["strength"]))][row["seed"]] = row[field]
     return cells
 
@@ -220,7 +226,7 @@ def episode_noise(rows: list[dict], candidate: str = CANDIDATE, reference: str =
     seeds would; near 0, the models themselves differ from seed to seed."""
     by_key = {(r["variant"], r["seed"], shift_name(r["perturbation"], r["strength"])): r for r in rows}
     shares = []
-    for shift in dict.fromkeys(shift_name(r["perturbation"], r["strength"]) for r in rows):
+    for shift in dict.fromkeys(shift_name(r["perturbation"], r["strength"]) for r in by_strength(rows)):
         seeds = sorted(
             s for v, s, x in by_key if (v, x) == (candidate, shift) and (reference, s, x) in by_key
         )

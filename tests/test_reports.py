@@ -62,6 +62,7 @@ def test_success_table_is_the_mean_and_95_percent_t_interval_over_seeds():
     assert table[0] == "| variant | none | widened 0.2 |"
     assert table[2] == "| full | 30.0 ± 24.8 (n=3) | 5.0 ± – (n=1) |"
     assert table[3] == "| no_thoughts | 10.0 ± – (n=1) | – |"
+    assert success_table(rows[::-1]).splitlines()[0] == table[0]  # shifts by strength, not row order
 
 
 def test_paired_difference_is_a_t_interval_over_the_seeds_both_variants_have():
