@@ -114,7 +114,9 @@ def training_peak(model: str, size: str, recipe: str, batch: int, device: str) -
     return {"peak_bytes": peak, "estimate_bytes": estimate(size, recipe, batch, model)}, teacher
 
 
-def latency(model: str, size: str, device: str, compile_mode: str | None, repeats: int) -> tuple[float, float]:
+def latency(
+    model: str, size: str, device: str, compile_mode: str | None, repeats: int
+) -> tuple[float, float]:
     """Median seconds of one select_action computing a chunk, eager or compiled, and the chunks
     sampled per call (1 when each timed call computed exactly one chunk, none from a queue)."""
     compiled = {} if compile_mode is None else {"compile_model": True, "compile_mode": compile_mode}
@@ -172,7 +174,10 @@ def main():
         measured = {model: latency(model, args.size, args.device, mode, args.repeats) for model in MODELS}
         seconds = {model: s for model, (s, _) in measured.items()}
         chunks = {model: n for model, (_, n) in measured.items()}
-        report["inference"][label] = seconds | {"cr/pi05": seconds["cr"] / seconds["pi05"], "chunks_per_call": chunks}
+        report["inference"][label] = seconds | {
+            "cr/pi05": seconds["cr"] / seconds["pi05"],
+            "chunks_per_call": chunks,
+        }
         record(output, report)
         print(f"inference {label}: " + ", ".join(f"{m} {1e3 * s:.1f} ms" for m, s in seconds.items())
               + f", CR / π0.5 {seconds['cr'] / seconds['pi05']:.3f}", flush=True)  # fmt: skip

@@ -234,20 +234,14 @@ def held_out_root(out: Path, strength: float) -> Path:
 
 
 def record_held_out(out: Path) -> None:
-    from record_metaworld import record
+    from record_metaworld import record_once
 
     for strength in (0.0, *STRENGTHS):
         root = held_out_root(out, strength)
-        if not (root / "meta" / "info.json").exists():
-            shift = {"perturbation": "position_widened", "strength": strength} if strength else {}
-            record(
-                root,
-                TASKS.split(","),
-                HELD_OUT_EPISODES,
-                seed=HELD_OUT_SEED,
-                repo_id="local/held_out",
-                **shift,
-            )
+        shift = {"perturbation": "position_widened", "strength": strength} if strength else {}
+        record_once(
+            root, TASKS.split(","), HELD_OUT_EPISODES, seed=HELD_OUT_SEED, repo_id="local/held_out", **shift
+        )
 
 
 def score_companion(out: Path, steps: int, variants: list[str], seeds: list[int]) -> None:
@@ -327,10 +321,9 @@ def fill(
     variants: list[str],
     seeds: list[int],
 ) -> None:
-    from record_metaworld import record
+    from record_metaworld import record_once
 
-    if not (out / "dataset" / "meta" / "info.json").exists():
-        record(out / "dataset", TASKS.split(","), expert_episodes)
+    record_once(out / "dataset", TASKS.split(","), expert_episodes)
     record_held_out(out)  # other seeds than the training data, at every graded shift
     score_held_out(out, grid, steps, variants, seeds)
     results, cells = GRIDS[grid]

@@ -102,11 +102,10 @@ def trained_base() -> tuple[Path, dict]:
 
 
 def train_base(out: Path, steps: int, expert_episodes: int) -> None:
-    from record_metaworld import record
+    from record_metaworld import record_once
 
     assert not set(BASE_TASKS) & set(TASKS.split(",")), "the grid's tasks are held out of the base"
-    if not (out / "dataset" / "meta" / "info.json").exists():
-        record(out / "dataset", list(BASE_TASKS), expert_episodes, seed=RECORD_SEED)
+    record_once(out / "dataset", list(BASE_TASKS), expert_episodes, seed=RECORD_SEED)
     train_variant(out, BASE_VARIANT, BASE_SEED, steps, VARIANTS[BASE_VARIANT], save_freq=steps // 6)
     publish_base(out, steps)
 

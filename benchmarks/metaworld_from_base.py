@@ -144,13 +144,12 @@ def main():
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("LP_NUM_THREADS", "1")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from record_metaworld import record
+    from record_metaworld import record_once
 
     base = trained_base()
     out = Path(args.out) / base[1]["sha256"]  # a fine-tune is reused only from its own base
     seeds = [int(s) for s in args.seeds.split(",")]
-    if not (out / "dataset" / "meta" / "info.json").exists():
-        record(out / "dataset", TASKS.split(","), args.expert_episodes)  # the from-scratch grid's demos
+    record_once(out / "dataset", TASKS.split(","), args.expert_episodes)  # the from-scratch grid's demos
     if args.calibrate_latent:
         calibrate_latent(out, base, seeds, args.steps, args.episodes)
     else:

@@ -135,16 +135,14 @@ def main():
     from lerobot.optim.factory import make_optimizer_and_scheduler
     from lerobot.policies import make_policy, make_pre_post_processors
     from lerobot.utils.random_utils import set_seed
-    from record_metaworld import record
+    from record_metaworld import record_once
 
     import lerobot_policy_cr  # noqa: F401  registers --policy.type=cr
     from lerobot_policy_cr.reusability import consumers_of, reusability_losses
 
     out = Path(args.out)
-    if not (out / "dataset" / "meta" / "info.json").exists():
-        record(out / "dataset", TASKS.split(","), args.expert_episodes)
-    if not (out / "held_out" / "meta" / "info.json").exists():
-        record(out / "held_out", TASKS.split(","), 3, seed=HELD_OUT_SEED, repo_id="local/held_out")
+    record_once(out / "dataset", TASKS.split(","), args.expert_episodes)
+    record_once(out / "held_out", TASKS.split(","), 3, seed=HELD_OUT_SEED, repo_id="local/held_out")
     flags = train_flags(out / "dataset", out / "unused", args.steps, args.seed, save_freq=args.steps)
     cfg = draccus.parse(TrainPipelineConfig, args=[*flags, *overrides])
     cfg.validate()

@@ -132,12 +132,11 @@ def main():
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from reasoning_plot import plot_latent_trajectories
-    from record_metaworld import record
+    from record_metaworld import record_once
 
     out = Path(args.out)
     dataset = out / "dataset"
-    if not (dataset / "meta" / "info.json").exists():
-        record(dataset, args.tasks.split(","), args.episodes)
+    record_once(dataset, args.tasks.split(","), args.episodes)
     checkpoint = train(dataset, out / "train", args.steps, args.seed)
 
     results = {

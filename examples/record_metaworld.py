@@ -18,6 +18,7 @@ The min/max over the dataset are exact for a bounded action space.
 """
 
 import argparse
+import fcntl
 import shutil
 from pathlib import Path
 
@@ -114,6 +115,23 @@ def record(
         success_rate[task] = kept / tried
     dataset.finalize()
     return dataset, success_rate
+
+
+def record_once(root: str | Path, tasks: list[str], episodes: int, **options) -> None:
+    """`record` to `root` unless a finished recording is there. Processes that share an output
+    folder (a grid run as several) take turns on `<root>.lock`, so one records and the others wait
+    for it; the recording is written to `<root>.partial` and moved to `root` once finalized, so a
+    run killed half-way leaves nothing that reads as done."""
+    root = Path(root)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    with open(root.with_name(root.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if (root / "meta" / "info.json").exists():
+            return
+        partial = root.with_name(root.name + ".partial")
+        record(partial, tasks, episodes, **options)
+        shutil.rmtree(root, ignore_errors=True)  # what an unfinished recording of older code left
+        partial.rename(root)
 
 
 def main():

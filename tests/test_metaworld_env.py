@@ -183,6 +183,42 @@ def test_recorder_keeps_successful_expert_episodes(tmp_path):
         record(tmp_path / "fail", [TASK], episodes=1, image_size=16, max_steps=3)
 
 
+def test_record_once_records_one_finished_dataset_for_processes_that_share_it(tmp_path, monkeypatch):
+    import threading
+
+    import record_metaworld
+    from lerobot.datasets import LeRobotDataset
+
+    calls = []
+    real_record = record_metaworld.record
+
+    def counted(root, *args, **kwargs):
+        calls.append(root)
+        return real_record(root, *args, **kwargs)
+
+    monkeypatch.setattr(record_metaworld, "record", counted)
+    root = tmp_path / "dataset"
+    root.mkdir()
+    (root / "unfinished").write_text("left by a recording that was killed")
+    runs = [
+        threading.Thread(
+            target=record_metaworld.record_once, args=(root, [TASK], 1), kwargs={"image_size": 16}
+        )
+        for _ in range(2)
+    ]
+    for run in runs:
+        run.start()
+    for run in runs:
+        run.join()
+    assert calls == [tmp_path / "dataset.partial"]  # one recorded, the other waited and found it done
+    assert not (root / "unfinished").exists() and (root / "meta" / "info.json").exists()
+    assert not (tmp_path / "dataset.partial").exists()
+    assert LeRobotDataset("local/metaworld_experts", root=root).num_episodes == 1
+    with pytest.raises(RuntimeError, match="succeeded only 0/3 times"):
+        record_metaworld.record_once(tmp_path / "failed", [TASK], 1, image_size=16, max_steps=3)
+    assert not (tmp_path / "failed").exists()  # nothing that reads as a finished recording
+
+
 def test_recorder_records_the_experts_under_a_graded_shift(tmp_path):
     from record_metaworld import record
 
