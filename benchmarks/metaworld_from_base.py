@@ -47,10 +47,10 @@ SECOND_TIER_SEEDS = SEEDS[:6]
 # near-identity init, which at d_z = 4 < D is a rank-4 projection, no longer the identity). At
 # `none` and the first graded strength, both episode sets; run before the pairs, since they decide
 # what full is. Three seeds each first (at two, a 95 % t interval is ±12.7 s / sqrt(2) and holds 0
-# at any spread seen here). At three, wae_into_tau − full was negative on every seed at both
-# shifts, its intervals holding 0 by 1.2-1.5 points ([-21.5, +1.5] and [-22.3, +1.2]); the
-# default at pi0.5 size hangs on it (issue 28: a departure from the paper stays only where the
-# grid shows it helps), so it takes six.
+# at any spread seen here). wae_into_tau took six: at three, every seed was below full at both
+# shifts but the intervals held 0 by 1.2-1.5 points, and the default at pi0.5 size hung on it
+# (issue 28: a departure from the paper stays only where the grid shows it helps). At six it is
+# 10.0 points below full at none ([-16.1, -3.9]) and 8.7 at 0.2 ([-13.0, -4.5]): sg(tau) stays.
 INTERFACE_CHOICES = {"wae_into_tau": SEEDS[:6], "random_wae_init": SEEDS[:3]}
 # Episode seeds of every cell, each set 20 episodes per task; away from every recording seed
 # (demos 0-2044, held-out 100000+, base 200000+).
