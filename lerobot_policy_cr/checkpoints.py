@@ -180,9 +180,12 @@ def load_adapter_checkpoint(policy_class, name_or_path, config, hub_kwargs: dict
         raise ValueError(
             f"{files[ADAPTER_CONFIG_FILE]} names no base_model_name_or_path to put the adapter on"
         )
+    if checkpoint_file(base, ADAPTER_CONFIG_FILE, {}, required=False):  # before loading it: no recursion
+        raise ValueError(
+            f"The base {base} that {files[ADAPTER_CONFIG_FILE]} names holds an adapter itself: "
+            "an adapter goes on a checkpoint without one"
+        )
     policy = load_policy(policy_class, base, config, {}, policy_kwargs)
-    if adapter_config(policy.model) is not None:
-        raise ValueError(f"The base {base} of the adapter {name_or_path} holds an adapter itself")
     add_adapter(policy.model, peft_config)
     load_adapter_state(policy.model, load_file(files[ADAPTER_WEIGHTS_FILE]), files[ADAPTER_WEIGHTS_FILE])
     buffers = load_file(files[BUFFERS_FILE])

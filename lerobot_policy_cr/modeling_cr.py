@@ -33,6 +33,7 @@ from torch import Tensor, nn
 
 from .adapters import adapter_config, add_adapter, check_same_adapter, default_targets
 from .backbone import CRPaliGemmaWithExpert, gemma_config
+from .check_checkpoint import refuse_unsafe
 from .checkpoints import HUB_KWARGS, load_policy, load_teacher, save_training_checkpoint
 from .configuration_cr import CRConfig
 from .ema import EMA, teacher_copy
@@ -672,10 +673,14 @@ class CRPolicy(PI05Policy):
     ) -> "CRPolicy":
         """Load a CR checkpoint, or warm-start from a π0.5 checkpoint (`lerobot/pi05_base` or a
         dir), strictly (`checkpoints.load_policy`). The teacher is read from teacher.safetensors
-        when the policy trains (resume), else it starts as the loaded student."""
+        when the policy trains (resume), else it starts as the loaded student. A checkpoint whose
+        files name code to import, a file to write or itself as its base is refused before any
+        of it loads (`check_checkpoint.py`): lerobot-eval and lerobot-train make the policy before
+        they load its processors."""
         hub_kwargs = {k: kwargs.pop(k) for k in HUB_KWARGS if k in kwargs}
         for unused in ("strict", "proxies", "resume_download"):
             kwargs.pop(unused, None)
+        refuse_unsafe(pretrained_name_or_path, hub_kwargs)
         if config is None:
             config = CRConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
         policy = load_policy(cls, pretrained_name_or_path, config, hub_kwargs, kwargs)

@@ -6,22 +6,27 @@ LeRobot's robot client then connects unchanged: `--policy_type=cr --pretrained_n
 same checkpoint> --policy_device=<the same device>`. LeRobot's own `lerobot.async_inference.
 policy_server` imports no plugin, loads whatever checkpoint a client names, unpickles what clients
 send and serves whoever asks. This entry point runs LeRobot's `PolicyServer` and changes what it
-reads, whom it serves and what it sends:
+loads, reads, whom it serves and what it sends:
+- at start, the checkpoint of `--policy_path` is checked file by file (`check_checkpoint.py`):
+  loading it imports nothing a file names; the action bound comes from its statistics;
 - every message is decoded by `safe_pickle.loads` (nothing in it is executed) and checked against
   the served checkpoint (`server_checks.py`): the checkpoint, policy type and device are the
-  server's (`--policy_path`, `--device`), each camera has the checkpoint's shape and holds uint8
-  or floats in [0, 1], the state is finite and within `--max_abs_state`, the task has at most
+  server's (`--policy_path`, `--device`), the features are exactly the checkpoint's and renamed
+  by nothing, each camera has the checkpoint's shape and holds uint8 or float32 in [0, 1], the
+  state as float32 is finite and within `--max_abs_state`, the task has at most
   `--max_task_chars`; a refusal is a gRPC error naming the field, never its value, and the server
   serves on;
 - one robot at a time (`Session`): the first client whose instructions pass opens a session bound
-  to its connection; other clients are refused (PERMISSION_DENIED) until it sends Ready again, its
-  pending GetActions is cancelled (its channel closed) or it is silent for
-  `--session_idle_timeout_s`. A session that closed or went silent is taken back by a new
-  connection from the same host (a robot whose channel reconnected) without new instructions;
-- an observation stream is bounded in size (`--max_observation_mb`) and time
-  (`--observation_timeout_s`), and another client's streams are refused before they are read, so
-  no client holds one of the `--max_workers` threads the session's Ready needs;
-- a chunk whose actions are not all finite is logged and not sent.
+  to its connection; other clients are refused (PERMISSION_DENIED) until it sends Ready again, a
+  call of its is cancelled (its channel closed) or it has had no call in flight for
+  `--session_idle_timeout_s`. A session's end clears everything it set; a robot whose connection
+  dropped starts again with new instructions (LeRobot's client does so when restarted);
+- no other client occupies the workers: its calls are refused before anything is read, and on a
+  free server one client's instructions at a time are checked (others: RESOURCE_EXHAUSTED);
+  an observation stream is bounded in size (`--max_observation_mb`) and time
+  (`--observation_timeout_s`);
+- a chunk is sent only when every action is finite and within the checkpoint's action bound
+  (`ActionBound`, `--action_margin`); otherwise it is logged and not sent.
 LeRobot's instructions handler then runs as it is, on bytes this server pickled from the checked
 `RemotePolicyConfig`; a checked observation goes straight to LeRobot's queue (`_enqueue_observation`).
 It binds loopback (`localhost`) unless `--host` says otherwise. Without changing LeRobot's client
@@ -35,6 +40,7 @@ import threading
 import time
 from concurrent import futures
 from dataclasses import dataclass, field
+from queue import Queue
 
 import draccus
 import grpc
@@ -43,12 +49,22 @@ from lerobot.async_inference.configs import PolicyServerConfig
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
 from lerobot.async_inference.policy_server import PolicyServer
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.factory import make_pre_post_processors
 from lerobot.transport import services_pb2, services_pb2_grpc
 from lerobot.transport.utils import MAX_MESSAGE_SIZE
 
 import lerobot_policy_cr  # noqa: F401  registers the cr config and processor steps
 from lerobot_policy_cr import safe_pickle
-from lerobot_policy_cr.server_checks import Refused, check_chunk, check_instructions, check_observation
+from lerobot_policy_cr.check_checkpoint import checkpoint_refusals
+from lerobot_policy_cr.server_checks import (
+    ActionBound,
+    Refused,
+    UnsafeChunk,
+    check_chunk,
+    check_instructions,
+    check_observation,
+    state_of,
+)
 
 TransferState = services_pb2.TransferState
 READY, INSTRUCTIONS, OBSERVATION, ACTIONS = (
@@ -78,6 +94,10 @@ class CRPolicyServerConfig(PolicyServerConfig):
     max_workers: int = field(default=4, metadata={"help": "threads serving requests"})
     max_task_chars: int = field(default=1000, metadata={"help": "longest task string accepted"})
     max_abs_state: float = field(default=1e4, metadata={"help": "largest |value| of a state entry accepted"})
+    action_margin: float = field(
+        default=0.1,
+        metadata={"help": "how far past the checkpoint's action min/max a sent action may lie, as a fraction of max - min"},
+    )
 
     def __post_init__(self):
         super().__post_init__()
@@ -90,6 +110,10 @@ class CRPolicyServerConfig(PolicyServerConfig):
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"--{name} must be positive")
+        if not 0 <= self.action_margin < float("inf"):
+            raise ValueError("--action_margin must be a finite fraction >= 0 of the action range")
+        if self.max_workers < 2:
+            raise ValueError("--max_workers must be at least 2: a robot's client has two calls in flight")
 
 
 def register_cr() -> None:
@@ -104,70 +128,140 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def host_of(peer: str) -> str:
-    """gRPC's peer string without its port: 'ipv4:10.0.0.7:51234' -> 'ipv4:10.0.0.7'."""
-    return peer.rsplit(":", 1)[0]
-
-
 class Session:
-    """The one client this server serves: bound to a gRPC peer (its connection) by the first
-    instructions that pass, ended by its Ready, by `end` (its GetActions cancelled) or by
-    `idle_timeout_s` of silence once another client asks. An ended session is `resumable` by a new
-    connection from its host that goes on without new instructions (a channel that reconnected);
-    instructions from anyone open a new one."""
+    """The one client this server serves, bound to its gRPC peer (its connection).
 
-    def __init__(self, idle_timeout_s: float, clock=time.monotonic):
-        self.idle_timeout_s, self.clock = idle_timeout_s, clock
+    While no session is open anyone may send Ready, and instructions, which are checked before they
+    `open` one. While one is open every other client is refused (PERMISSION_DENIED). It ends when
+    its client sends Ready, when a call of its client ends before returning (its channel closed),
+    or, once another client asks, when its client has had no call in flight for `idle_timeout_s`.
+    Each end runs `on_end` (the server clears what the session set: instructions, queued
+    observations, actions), and a new session starts from nothing: no session acts on another's
+    instructions. Each call of the session holds a ticket (the session's number) from `enter` or
+    `open` to `leave`; a ticket of an ended session changes nothing."""
+
+    def __init__(self, idle_timeout_s: float, on_end=lambda: None, clock=time.monotonic):
+        self.idle_timeout_s, self.on_end, self.clock = idle_timeout_s, on_end, clock
         self.lock = threading.Lock()
         self.peer: str | None = None
-        self.resumable: str | None = None  # the host of the session that ended without Ready
-        self.last_seen = 0.0
+        self.number = 0  # the open session's ticket; every open and every end moves it on
+        self.calls = 0  # the session's calls in flight
+        self.quiet_since = 0.0  # when the session's last call returned
 
-    def admit(self, peer: str, request: str) -> bool:
-        """Serve `request` from `peer`, or raise Refused; True when these instructions opened the session."""
+    def enter(self, peer: str, request: str) -> int | None:
+        """Admit a call of `peer`: a call of the session's client (its ticket), or, while no
+        session is open, Ready or instructions (None: instructions then `open` one); refuse the rest."""
         with self.lock:
-            now = self.clock()
-            if self.peer not in (None, peer) and now - self.last_seen > self.idle_timeout_s:
-                self.peer, self.resumable = None, host_of(self.peer)
-            opened = False
-            if self.peer is None:
-                if request == INSTRUCTIONS:
-                    self.peer, self.resumable, opened = peer, None, True
-                elif request != READY:
-                    if host_of(peer) != self.resumable:
-                        raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "send policy instructions first: no session is open")  # fmt: skip
-                    self.peer = peer
-            elif self.peer != peer:
+            self._end_if_idle(peer)
+            if self.peer == peer:
+                self.calls += 1
+                return self.number
+            if self.peer is not None:
                 raise Refused(
                     grpc.StatusCode.PERMISSION_DENIED,
                     "this server is serving another client's session; it ends when that client sends "
                     f"Ready, closes its channel or is silent for --session_idle_timeout_s={self.idle_timeout_s:g}",
                 )
-            elif request == READY:
-                self.peer = None
-            self.last_seen = now
-            return opened
+            if request not in (READY, INSTRUCTIONS):
+                raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "send policy instructions first: no session is open")  # fmt: skip
+            return None
 
-    def end(self, peer: str, resumable: bool) -> None:
+    def open(self, peer: str) -> int:
+        """Open the session for `peer`, whose instructions passed, with this call in flight; its ticket."""
         with self.lock:
-            if self.peer == peer:
-                self.peer, self.resumable = None, host_of(peer) if resumable else None
+            self._end_if_idle(peer)
+            if self.peer is not None and self.peer != peer:
+                raise Refused(grpc.StatusCode.PERMISSION_DENIED, "another client opened a session first")
+            if self.peer is None:
+                self.peer, self.number, self.calls = peer, self.number + 1, 0
+            self.calls += 1
+            return self.number
+
+    def leave(self, ticket: int) -> None:
+        """A call of `ticket` returned: idleness runs from now when it was the last in flight."""
+        with self.lock:
+            if self.is_current(ticket):
+                self.calls -= 1
+                self.quiet_since = self.clock()
+
+    def end(self, ticket: int) -> None:
+        """End the session of `ticket`: its client's Ready, or a call of its that ended before returning."""
+        with self.lock:
+            if self.is_current(ticket):
+                self._end()
+
+    def is_current(self, ticket: int | None) -> bool:
+        return self.peer is not None and ticket == self.number
+
+    def _end_if_idle(self, asking: str) -> None:
+        idle = self.calls == 0 and self.clock() - self.quiet_since > self.idle_timeout_s
+        if self.peer not in (None, asking) and idle:
+            self._end()
+
+    def _end(self) -> None:
+        self.peer, self.number, self.calls = None, self.number + 1, 0
+        self.on_end()
+
+
+class RateLimitedLog:
+    """At most `per_second` warnings a second, then one line counting those not written: a flood
+    of refused calls costs the server no more than that."""
+
+    def __init__(self, logger, per_second: int = 10, clock=time.monotonic):
+        self.logger, self.per_second, self.clock = logger, per_second, clock
+        self.lock = threading.Lock()
+        self.window, self.written, self.dropped = -1.0, 0, 0
+
+    def __call__(self, line: str) -> None:
+        with self.lock:
+            now = self.clock()
+            if now - self.window >= 1.0:
+                if self.dropped:
+                    self.logger.warning(f"{self.dropped} more refusals in the last second were not logged")
+                self.window, self.written, self.dropped = now, 0, 0
+            if self.written == self.per_second:
+                self.dropped += 1
+                return
+            self.written += 1
+        self.logger.warning(line)
 
 
 class CRPolicyServer(PolicyServer):
-    """LeRobot's `PolicyServer` behind the decoder, the server's checks and its one session."""
+    """LeRobot's `PolicyServer` behind the decoder, the server's checks and its one session.
+
+    What a session sets (LeRobot's instructions, policy and processors, queued observations, the
+    timesteps predicted) changes only under `state_lock` and only for the current session's calls,
+    so `clear_session` (run at each session's end, under the same lock) leaves nothing of it."""
 
     def __init__(self, config: CRPolicyServerConfig):
         super().__init__(config)
+        refusals = checkpoint_refusals(config.policy_path)
+        if refusals:
+            raise ValueError(f"--policy_path={config.policy_path} is not a checkpoint this server loads:\n" + "\n".join(refusals))  # fmt: skip
         self.served = PreTrainedConfig.from_pretrained(config.policy_path)
         if self.served.type != "cr":
             raise ValueError(
                 f"--policy_path={config.policy_path} holds a {self.served.type!r} policy, not 'cr'"
             )
-        self.session = Session(config.session_idle_timeout_s)
+        self.bound = ActionBound.of(
+            *make_pre_post_processors(self.served, pretrained_path=config.policy_path), config.action_margin
+        )
+        self.state_lock = threading.RLock()
+        self.checking = threading.Semaphore(1)  # one worker at most checks a free server's instructions
+        self.call = threading.local()  # the ticket of the call this thread serves
+        self.session = Session(config.session_idle_timeout_s, on_end=self.clear_session)
+        self.refusal_log = RateLimitedLog(self.logger)
+
+    def clear_session(self) -> None:
+        with self.state_lock:
+            self.lerobot_features = self.actions_per_chunk = self.policy = None
+            self.preprocessor = self.postprocessor = self.last_processed_obs = None
+            self.observation_queue = Queue(maxsize=1)
+            with self._predicted_timesteps_lock:
+                self._predicted_timesteps = set()
 
     def _refuse(self, context, refused: Refused):
-        self.logger.warning(f"Refused {context.peer()}: {refused.message}")
+        self.refusal_log(f"Refused {context.peer()}: {refused.message}")
         context.abort(refused.code, refused.message)
 
     def _load(self, data: bytes, expected: type):
@@ -178,56 +272,90 @@ class CRPolicyServer(PolicyServer):
 
     def Ready(self, request, context):
         try:
-            self.session.admit(context.peer(), READY)
+            ticket = self.session.enter(context.peer(), READY)
         except Refused as refused:
             self._refuse(context, refused)
-        return super().Ready(request, context)
+        if ticket is not None:
+            self.session.end(ticket)  # the session's client starts again: its session ends whole
+        with self.state_lock:
+            return super().Ready(request, context)
 
     def SendPolicyInstructions(self, request, context):
-        peer, opened = context.peer(), False
+        """Checked instructions, then LeRobot's handler (it loads the served checkpoint). On a free
+        server the check comes before the session opens, one client's at a time: another client's
+        is refused (RESOURCE_EXHAUSTED) meanwhile, so checks hold one worker at most."""
+        peer, ticket, checking = context.peer(), None, False
         try:
-            opened = self.session.admit(peer, INSTRUCTIONS)
+            ticket = self.session.enter(peer, INSTRUCTIONS)
+            if ticket is None and not (checking := self.checking.acquire(blocking=False)):
+                raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, "the server is checking another client's instructions: try again")  # fmt: skip
             specs = self._load(request.data, RemotePolicyConfig)
             check_instructions(specs, self.config, self.served)
+            if ticket is None:
+                ticket = self.session.open(peer)
         except Refused as refused:
-            if opened:
-                self.session.end(peer, resumable=False)
+            self.session.leave(ticket)
             self._refuse(context, refused)
-        return super().SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(specs)), context)
+        finally:
+            if checking:
+                self.checking.release()
+        try:
+            with self.state_lock:
+                if not self.session.is_current(ticket):
+                    return services_pb2.Empty()
+                setup = services_pb2.PolicySetup(data=pickle.dumps(specs))
+                return super().SendPolicyInstructions(setup, context)
+        finally:
+            self.session.leave(ticket)
 
     def SendObservations(self, request_iterator, context):
         """LeRobot's handler, minus its plain `pickle.loads` (and the FPS figures it only logs):
         the checked observation goes to LeRobot's `_enqueue_observation` directly. Another
         client's stream is refused before a byte of it is read."""
         try:
-            self.session.admit(context.peer(), OBSERVATION)
+            ticket = self.session.enter(context.peer(), OBSERVATION)
+        except Refused as refused:
+            self._refuse(context, refused)
+        try:
             observation = self._load(self._receive(request_iterator, context), TimedObservation)
             check_observation(observation, self.lerobot_features, self.config)
         except Refused as refused:
+            self.session.leave(ticket)
             self._refuse(context, refused)
-        self._enqueue_observation(observation)
-        return services_pb2.Empty()
+        try:
+            with self.state_lock:
+                if self.session.is_current(ticket):
+                    self._enqueue_observation(observation)
+            return services_pb2.Empty()
+        finally:
+            self.session.leave(ticket)
 
     def GetActions(self, request, context):
         """LeRobot's handler for the session's client; a call that ends before it returns (the
         client closed its channel) ends the session."""
-        peer = context.peer()
         try:
-            self.session.admit(peer, ACTIONS)
+            ticket = self.session.enter(context.peer(), ACTIONS)
         except Refused as refused:
             self._refuse(context, refused)
         returned = threading.Event()
-        context.add_callback(lambda: returned.is_set() or self.session.end(peer, resumable=True))
+        context.add_callback(lambda: returned.is_set() or self.session.end(ticket))
+        self.call.ticket = ticket
         try:
             return super().GetActions(request, context)
         finally:
             returned.set()
+            self.session.leave(ticket)
 
     def _predict_action_chunk(self, observation_t: TimedObservation):
-        """LeRobot's chunk, refused unless every action is finite: LeRobot's GetActions logs the
-        error and the robot gets no chunk."""
-        chunk = super()._predict_action_chunk(observation_t)
-        check_chunk(chunk, observation_t.get_timestep())
+        """LeRobot's chunk for the current session's observation, sent only if every action is
+        finite and within the checkpoint's bound; otherwise LeRobot's GetActions logs the error
+        and the robot gets no chunk."""
+        with self.state_lock:
+            if not self.session.is_current(self.call.ticket):
+                raise UnsafeChunk(f"observation #{observation_t.get_timestep()} is of a session that ended: not served")  # fmt: skip
+            chunk = super()._predict_action_chunk(observation_t)
+            state = state_of(observation_t.get_observation(), self.lerobot_features)
+        check_chunk(chunk, self.bound, state, observation_t.get_timestep())
         return chunk
 
     def _receive(self, request_iterator, context) -> bytes:

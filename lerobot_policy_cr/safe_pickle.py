@@ -23,11 +23,20 @@ The limits are those of real messages, recorded from LeRobot's robot client (`hw
 instructions; observations of floats, numpy scalars, uint8 camera and uint16 depth arrays and a task
 string, pickled at protocol 4 as Python 3.12 does and at 5 as 3.14 does; tests/test_safe_pickle.py):
 - only the opcodes in `OPCODES`, which those messages use;
-- at most `MAX_OPCODES` opcodes (the recorded messages: 130 to 370) and nesting at most
+- at most `MAX_OPCODES` opcodes (the recorded messages: 130 to 370; a full decode at the limit
+  takes about 10 ms) and nesting at most
   `MAX_DEPTH` deep (the recorded messages: 7);
-- a memo reference only to an atom, a `Global`, a dtype or a tuple of atoms: real messages share
-  interned strings, globals, dtypes and shape tuples, never a container of containers, so no
-  decoded value is a DAG that would grow when walked;
+- a memo reference only to an atom, a `Global`, a dtype or a tuple of atoms (judged once, when
+  stored): real messages share interned strings, globals, dtypes and shape tuples, never a
+  container of containers, so no decoded value is a DAG that would grow when walked;
+- building spends at most `len(data) + BUILD_ALLOWANCE` units (`Builder`: a unit is one slot of a
+  container made or one byte of an array made; real messages spend fewer than their length). A
+  shared value is built once per reference, so this, not the stream, bounds what building makes.
+  With at most `MAX_OPCODES` values decoded, loading takes time linear in the message and memory
+  of at most about 200 bytes a unit beside the message itself, refused before the allocation
+  that would pass the budget (tests/test_safe_pickle.py: a 14 KB message of 5,000 references to
+  one 4,000-slot tuple is refused in 0.1 s at a 0.7 MB peak; 1,000 arrays over one shared 1 MB
+  bytes object in 0.1 s at 2.3 MB);
 - BUILD only on the `Call` just made, once; a global's attributes are never set.
 Torch tensors are refused: LeRobot's robots return numpy arrays and numbers.
 
@@ -44,8 +53,9 @@ from dataclasses import dataclass, fields
 import numpy as np
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
 
-MAX_OPCODES = 100_000
+MAX_OPCODES = 10_000
 MAX_DEPTH = 10
+BUILD_ALLOWANCE = 1 << 16  # build units past the message's length (`Builder`)
 PROTOCOLS = (4, 5)
 NUMERIC_DTYPES = {"b1", "u1", "u2", "u4", "u8", "i1", "i2", "i4", "i8", "f2", "f4", "f8"}
 OPCODES = {
@@ -135,14 +145,7 @@ class Decoder:
     def fetch(self, index: int):
         if not 0 <= index < len(self.memo):
             raise Refused("a memo reference to an entry the stream never stored")
-        value = self.memo[index]
-        shareable = (
-            isinstance(value, ATOMS + (Global,))
-            or isinstance(value, tuple)
-            and all(isinstance(v, ATOMS) for v in value)
-            or isinstance(value, Call)
-            and value.function.key == ("numpy", "dtype")
-        )
+        value, shareable = self.memo[index]
         if not shareable:
             raise Refused(
                 f"a memo reference to {describe(value)}: real messages share only atoms, globals, "
@@ -151,9 +154,18 @@ class Decoder:
         return value
 
     def store(self) -> None:
+        """MEMOIZE: the value and whether a reference may share it, judged once (a tuple cannot change)."""
         if not self.stack:
             raise Refused("a memo store of nothing")
-        self.memo.append(self.stack[-1])
+        value = self.stack[-1]
+        shareable = (
+            isinstance(value, ATOMS + (Global,))
+            or isinstance(value, tuple)
+            and all(isinstance(v, ATOMS) for v in value)
+            or isinstance(value, Call)
+            and value.function.key == ("numpy", "dtype")
+        )
+        self.memo.append((value, shareable))
 
     def add_items(self, container, items: list, keyed: bool) -> None:
         """APPEND(S) (`keyed=False`) onto a list, SETITEM(S) onto a dict."""
@@ -258,20 +270,38 @@ def exactly(value, expected) -> bool:
     return type(value) is type(expected) and value == expected
 
 
-def build(value):
-    """The message's Python value from a decoded one: containers item by item, each `Call` by the
-    builder `GLOBALS` names for its global."""
-    if isinstance(value, bytes):
-        raise Refused(f"{describe(value)} outside an array: no message field is bytes")
-    if isinstance(value, ATOMS):
-        return value
-    if isinstance(value, tuple | list):
-        return type(value)(build(v) for v in value)
-    if isinstance(value, dict):
-        return {key: build(v) for key, v in value.items()}
-    if isinstance(value, Call):
-        return GLOBALS[value.function.key](value)
-    raise Refused("a bare global where a value belongs")
+class Builder:
+    """The message's Python value from a decoded one, within a budget of `limit` units: a unit is
+    one slot of a container or dataclass made, or one byte of an array or numpy scalar made. A
+    value shared through memo references is built once per reference, so the budget, not the
+    stream's length, bounds what building makes: a message past it is refused before the
+    container or array that would pass it is allocated."""
+
+    def __init__(self, limit: int):
+        self.limit, self.spent = limit, 0
+
+    def spend(self, units: int) -> None:
+        self.spent += units
+        if self.spent > self.limit:
+            raise Refused(
+                f"a message that builds over {self.limit} slots and array bytes: "
+                "memo references share one value many times"
+            )
+
+    def build(self, value):
+        """Containers item by item, each `Call` by the builder `GLOBALS` names for its global."""
+        if isinstance(value, bytes):
+            raise Refused(f"{describe(value)} outside an array: no message field is bytes")
+        if isinstance(value, ATOMS):
+            return value
+        if isinstance(value, tuple | list | dict):
+            self.spend(1 + len(value))
+            if isinstance(value, dict):
+                return {key: self.build(v) for key, v in value.items()}
+            return type(value)(self.build(v) for v in value)
+        if isinstance(value, Call):
+            return GLOBALS[value.function.key](value, self)
+        raise Refused("a bare global where a value belongs")
 
 
 MESSAGES = {
@@ -280,16 +310,17 @@ MESSAGES = {
 }
 
 
-def message_instance(call: Call):
+def message_instance(call: Call, builder: Builder):
     """A message dataclass as pickle writes one: NEWOBJ with no arguments, BUILD with exactly its fields."""
     cls, state = MESSAGES[call.function.key], call.state
     names = {f.name for f in fields(cls)}
     if not (call.new and call.args == () and isinstance(state, dict) and set(state) == names):
         raise Refused(f"a {cls.__name__} not as pickle writes one: NEWOBJ, then BUILD with its fields")
-    return cls(**{key: build(value) for key, value in state.items()})
+    builder.spend(len(names))
+    return cls(**{key: builder.build(value) for key, value in state.items()})
 
 
-def dtype_of(call) -> np.dtype:
+def dtype_of(call, builder: Builder | None = None) -> np.dtype:
     """numpy's pickle of a numeric dtype: dtype(code, False, True), BUILD (3, order, None, None,
     None, -1, -1, 0). Object, structured and other dtypes are refused."""
     if not (isinstance(call, Call) and call.function.key == ("numpy", "dtype")):
@@ -310,7 +341,7 @@ def dtype_of(call) -> np.dtype:
     return np.dtype(code).newbyteorder(state[1])  # '|' (one byte) and '=' leave it as it is
 
 
-def array_from(raw, dtype, shape, order: str) -> np.ndarray:
+def array_from(raw, dtype, shape, order: str, builder: Builder) -> np.ndarray:
     """A new array of `shape` from exactly its bytes."""
     dtype = dtype_of(dtype)
     if not (isinstance(shape, tuple) and len(shape) <= 8 and all(type(n) is int and n >= 0 for n in shape)):
@@ -320,10 +351,11 @@ def array_from(raw, dtype, shape, order: str) -> np.ndarray:
             f"an array whose shape claims {math.prod(shape)} items of {dtype.itemsize} bytes; "
             f"its data is {describe(raw)}"
         )
+    builder.spend(len(raw))
     return np.frombuffer(raw, dtype).reshape(shape, order=order).copy(order="K")
 
 
-def reconstructed_array(call: Call) -> np.ndarray:
+def reconstructed_array(call: Call, builder: Builder) -> np.ndarray:
     """Protocol 4: _reconstruct(ndarray, (0,), b'b'), BUILD (1, shape, dtype, fortran, bytes)."""
     args, state = call.args, call.state
     if not (
@@ -338,10 +370,10 @@ def reconstructed_array(call: Call) -> np.ndarray:
         and type(state[3]) is bool
     ):
         raise Refused("a numpy array not as numpy pickles one (_reconstruct, then its state)")
-    return array_from(state[4], state[2], state[1], "F" if state[3] else "C")
+    return array_from(state[4], state[2], state[1], "F" if state[3] else "C", builder)
 
 
-def buffer_array(call: Call) -> np.ndarray:
+def buffer_array(call: Call, builder: Builder) -> np.ndarray:
     """Protocol 5: _frombuffer(bytes, dtype, shape, order)."""
     args = call.args
     if (
@@ -351,10 +383,10 @@ def buffer_array(call: Call) -> np.ndarray:
         or not (isinstance(args[3], str) and args[3] in ("C", "F"))
     ):
         raise Refused("a numpy array not as numpy pickles one (_frombuffer(data, dtype, shape, order))")
-    return array_from(args[0], args[1], args[2], args[3])
+    return array_from(args[0], args[1], args[2], args[3], builder)
 
 
-def numpy_scalar(call: Call) -> np.generic:
+def numpy_scalar(call: Call, builder: Builder) -> np.generic:
     """scalar(dtype, bytes of one item)."""
     args = call.args
     if call.new or call.state is not UNSET or len(args) != 2:
@@ -362,10 +394,11 @@ def numpy_scalar(call: Call) -> np.generic:
     dtype = dtype_of(args[0])
     if not isinstance(args[1], bytes) or len(args[1]) != dtype.itemsize:
         raise Refused(f"a numpy scalar of {dtype.itemsize} bytes whose data is {describe(args[1])}")
+    builder.spend(dtype.itemsize)
     return np.frombuffer(args[1], dtype)[0]
 
 
-def bare_array_type(call: Call):
+def bare_array_type(call: Call, builder: Builder):
     raise Refused("numpy.ndarray called: arrays are rebuilt only as numpy pickles them")
 
 
@@ -383,7 +416,7 @@ def loads(data: bytes, expected: type):
     """Decode `data` (see the module docstring); the message must be an `expected`."""
     decoded = decode(data)
     try:
-        value = build(decoded)
+        value = Builder(limit=len(data) + BUILD_ALLOWANCE).build(decoded)
     except Refused:
         raise
     except Exception as error:  # noqa: BLE001  a check above missed a case: still a refusal, never a crash

@@ -1,5 +1,13 @@
 """What a robot client's messages may say, checked against the served checkpoint before LeRobot's
-handlers read them (policy_server.py), and the one check on what the server sends back.
+handlers read them (policy_server.py), and the checks on what the server sends back.
+
+One view of the features: LeRobot's handler reads an observation through the client's
+`lerobot_features` as they are (`build_dataset_frame`: `observation.state` by its joint names, each
+camera by its name) and the policy reads what the preprocessor's rename step makes of that with the
+client's `rename_map`. So the instructions must declare exactly the checkpoint's input features and
+rename nothing; what is checked is then what both read. Every number is checked as the policy will
+read it: the state as the float32 array LeRobot builds (`state_of`), not as the value sent (numpy
+wraps `abs` of an integer at its type's minimum).
 
 Each refusal is a `Refused` with its gRPC status. Its message names the field, its type and its
 size, never the client's value: a field is named by its key only when the key is short and
@@ -7,6 +15,7 @@ printable (`field`).
 """
 
 import math
+from dataclasses import dataclass
 from numbers import Real
 
 import grpc
@@ -15,6 +24,9 @@ import torch
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType
+from lerobot.processor import RelativeActionsProcessorStep, UnnormalizerProcessorStep
+from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.feature_utils import build_dataset_frame
 
 from .safe_pickle import describe
 
@@ -25,13 +37,16 @@ INVALID, DENIED = grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.PERMISSION_D
 
 
 class Refused(Exception):
+    """A client's message the server does not serve, with the gRPC status it answers."""
+
     def __init__(self, code: grpc.StatusCode, message: str):
         self.code, self.message = code, message
         super().__init__(message)
 
 
-class NonFiniteActions(RuntimeError):
-    """The policy computed a chunk with a NaN or infinite action: it is not sent."""
+class UnsafeChunk(RuntimeError):
+    """The policy computed a chunk that is not finite or leaves the checkpoint's action bound: it is
+    not sent."""
 
 
 def field(key) -> str:
@@ -47,9 +62,10 @@ def camera_shape(served: PreTrainedConfig, key: str) -> tuple[int, int, int]:
     return height, width, channels
 
 
+# ------------------------------------------------------------------------------ instructions
 def check_instructions(specs: RemotePolicyConfig, config, served: PreTrainedConfig) -> None:
     """Refuse a client's `RemotePolicyConfig` unless it asks for what this server serves
-    (`config`: the server's CRPolicyServerConfig) with the checkpoint's own features."""
+    (`config`: the server's CRPolicyServerConfig) with exactly the checkpoint's own features."""
     if specs.policy_type != "cr":
         raise Refused(
             DENIED, f"policy_type is {describe(specs.policy_type)}, not 'cr': this server serves only 'cr'"
@@ -71,37 +87,59 @@ def check_instructions(specs: RemotePolicyConfig, config, served: PreTrainedConf
         raise Refused(
             INVALID, f"actions_per_chunk ({describe(chunk)}) must be an int from 1 to the policy's chunk_size {served.chunk_size}"
         )  # fmt: skip
-    renames = specs.rename_map
-    if not isinstance(renames, dict) or not all(
-        isinstance(k, str) and isinstance(v, str) for k, v in renames.items()
-    ):
+    check_rename_map(specs.rename_map)
+    check_features(specs.lerobot_features, served)
+
+
+def check_rename_map(renames) -> None:
+    """LeRobot's handler reads each feature by its declared name and the preprocessor renames
+    after it, so a rename would let the policy read under one name what was checked under another."""
+    if not isinstance(renames, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in renames.items()):  # fmt: skip
         raise Refused(INVALID, "rename_map must map str to str")
-    features = specs.lerobot_features
+    if any(key != value for key, value in renames.items()):
+        raise Refused(
+            INVALID,
+            "rename_map must rename nothing: LeRobot's server reads each feature by the name the robot "
+            "declares; name the robot's cameras and state as the checkpoint does",
+        )
+
+
+def check_features(features, served: PreTrainedConfig) -> None:
+    """`lerobot_features` (hw_to_dataset_features' dict) must be exactly the served inputs: the
+    state as float32 of the checkpoint's length with one distinct name per entry, each camera as
+    an image of the checkpoint's (height, width, channels), nothing else."""
     if not isinstance(features, dict) or not all(
         isinstance(key, str) and well_formed_feature(feature) for key, feature in features.items()
     ):
         raise Refused(
             INVALID, "lerobot_features must be hw_to_dataset_features' dict {key: {dtype, shape, names}}"
         )
-    sent = {renames.get(key, key): feature for key, feature in features.items()}
-    for key, wanted in served.input_features.items():
-        if key not in sent:
+    for key in served.input_features:
+        if key not in features:
             raise Refused(INVALID, f"lerobot_features lacks {key!r}, an input of the served policy")
-        shape = tuple(sent[key]["shape"])
-        if wanted.type is FeatureType.STATE and (
-            shape != tuple(wanted.shape) or len(sent[key]["names"] or ()) != shape[0]
-        ):
-            raise Refused(INVALID, f"{key} declares shape {shape} and {len(sent[key]['names'] or ())} names; the served policy reads {tuple(wanted.shape)}")  # fmt: skip
-        if wanted.type is FeatureType.VISUAL and shape != camera_shape(served, key):
+    for key in features:
+        if key not in served.input_features:
+            raise Refused(
+                INVALID,
+                f"lerobot_features has {field(key)}, which the served policy does not read "
+                f"({sorted(served.input_features)})",
+            )
+    for key, wanted in served.input_features.items():
+        feature, shape = features[key], tuple(features[key]["shape"])
+        if wanted.type is FeatureType.STATE:
+            names = feature["names"] or []
+            if feature["dtype"] != "float32" or shape != tuple(wanted.shape) or len(names) != shape[0]:
+                raise Refused(INVALID, f"{key} declares {feature['dtype'][:16]!r} of shape {shape} with {len(names)} names; the served policy reads float32 {tuple(wanted.shape)}")  # fmt: skip
+        elif feature["dtype"] not in ("image", "video") or shape != camera_shape(served, key):
             raise Refused(
                 INVALID,
                 f"{key} is declared {shape} (height, width, channels); the served policy was trained on "
-                f"{camera_shape(served, key)}: set the camera to that resolution",
+                f"{camera_shape(served, key)} images: set the camera to that resolution",
             )
-    cameras = sorted(served.image_features)
-    for key, feature in features.items():
-        if feature["dtype"] in ("image", "video") and renames.get(key, key) not in cameras:
-            raise Refused(INVALID, f"lerobot_features has the camera {field(key)}, which the served policy does not read ({cameras})")  # fmt: skip
+    joints = features[OBS_STATE]["names"] if OBS_STATE in features else []
+    cameras = {key.removeprefix(IMAGE_PREFIX) for key in served.image_features}
+    if len(set(joints)) != len(joints) or set(joints) & (cameras | {"task"}):
+        raise Refused(INVALID, f"{OBS_STATE}'s names must be distinct and name no camera and not 'task'")
 
 
 def well_formed_feature(feature) -> bool:
@@ -110,23 +148,34 @@ def well_formed_feature(feature) -> bool:
     shape, names = feature.get("shape"), feature.get("names")
     return (
         isinstance(shape, tuple | list)
+        and len(shape) > 0
         and all(type(n) is int and n > 0 for n in shape)
         and (names is None or isinstance(names, list) and all(isinstance(n, str) for n in names))
     )
 
 
+# ------------------------------------------------------------------------------ observations
 def is_number(value) -> bool:
     return isinstance(value, Real | np.integer | np.floating) and not isinstance(value, bool | np.bool_)
+
+
+def state_of(values: dict, features: dict[str, dict]) -> np.ndarray:
+    """The state as LeRobot's handler builds it from a raw observation: float32 in the order of
+    the declared names (`build_dataset_frame`, which the server's handler calls too); a value past
+    float32's range becomes inf there."""
+    with np.errstate(over="ignore"):
+        return build_dataset_frame({OBS_STATE: features[OBS_STATE]}, values, "observation")[OBS_STATE]
 
 
 def check_observation(observation: TimedObservation, features: dict[str, dict] | None, config) -> None:
     """Refuse a `TimedObservation` unless it holds exactly what the client's instructions declared
     (`features`, checked against the checkpoint), every value in range (`config`: the server's
-    limits): finite numbers, cameras of the declared shape as uint8 or floats in [0, 1]."""
+    limits) as the policy reads it: the float32 state finite and within ±max_abs_state, cameras of
+    the declared shape as uint8 or float32 in [0, 1]."""
     if features is None:
         raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "send policy instructions before observations")
     stamp, step = observation.timestamp, observation.timestep
-    if not (is_number(stamp) and math.isfinite(stamp) and 0 <= stamp < MAX_TIMESTAMP):
+    if not (is_number(stamp) and 0 <= float(stamp) < MAX_TIMESTAMP):
         raise Refused(INVALID, f"timestamp ({describe(stamp)}) must be Unix seconds from 0 to 2^32")
     if type(step) is not int or not 0 <= step < MAX_TIMESTEP or type(observation.must_go) is not bool:
         raise Refused(INVALID, f"timestep ({describe(step)}) must be an int from 0 to 2^31, must_go a bool")
@@ -136,10 +185,8 @@ def check_observation(observation: TimedObservation, features: dict[str, dict] |
     task = values.get("task", "")
     if not isinstance(task, str) or len(task) > config.max_task_chars:
         raise Refused(INVALID, f"observation['task'] is {describe(task)}: a str of at most --max_task_chars={config.max_task_chars}")  # fmt: skip
-    cameras = {
-        key.removeprefix(IMAGE_PREFIX): f for key, f in features.items() if f["dtype"] in ("image", "video")
-    }
-    joints = [name for f in features.values() if f["dtype"] == "float32" and len(f["shape"]) == 1 for name in f["names"] or ()]  # fmt: skip
+    cameras = {key.removeprefix(IMAGE_PREFIX): f for key, f in features.items() if key != OBS_STATE}
+    joints = features[OBS_STATE]["names"]
     declared = set(cameras) | set(joints)
     if declared - values.keys() or values.keys() - declared - {"task"}:
         missing, extra = len(declared - values.keys()), len(values.keys() - declared - {"task"})
@@ -147,27 +194,80 @@ def check_observation(observation: TimedObservation, features: dict[str, dict] |
             INVALID, f"observation lacks {missing} and adds {extra} of the keys its instructions declared"
         )
     for camera, feature in cameras.items():
-        image = values[camera]
-        if not isinstance(image, np.ndarray) or image.shape != tuple(feature["shape"]):
-            raise Refused(
-                INVALID, f"observation[{field(camera)}] must be an array of shape {tuple(feature['shape'])}"
-            )
-        if image.dtype != np.uint8 and not (
-            image.dtype.kind == "f" and bool(np.isfinite(image).all()) and image.min() >= 0 and image.max() <= 1
-        ):  # fmt: skip
-            raise Refused(
-                INVALID, f"observation[{field(camera)}] must be uint8, or floats all finite in [0, 1]"
-            )
+        check_camera(camera, values[camera], tuple(feature["shape"]))
     for name in joints:
-        value = values[name]
-        if not (is_number(value) and math.isfinite(value) and abs(value) <= config.max_abs_state):
-            raise Refused(INVALID, f"observation[{field(name)}] ({describe(value)}) must be a finite number within ±{config.max_abs_state:g} (--max_abs_state)")  # fmt: skip
+        if not is_number(values[name]):
+            raise Refused(INVALID, f"observation[{field(name)}] is {describe(values[name])}, not a number")
+    try:
+        state = state_of(values, features)
+    except (OverflowError, ValueError):  # an int past every float: no robot reads one
+        raise Refused(INVALID, f"{OBS_STATE} holds an integer float32 cannot hold") from None
+    for name, value in zip(joints, state.tolist(), strict=True):
+        if not (math.isfinite(value) and abs(value) <= config.max_abs_state):
+            raise Refused(INVALID, f"observation[{field(name)}] is, as float32, not a finite number within ±{config.max_abs_state:g} (--max_abs_state)")  # fmt: skip
 
 
-def check_chunk(chunk: list[TimedAction], timestep: int) -> None:
-    """A chunk is sent only if every action in it is finite."""
-    bad = sum(not bool(torch.isfinite(action.get_action()).all()) for action in chunk)
-    if bad:
-        raise NonFiniteActions(
-            f"the chunk for observation #{timestep} has {bad} of {len(chunk)} actions not finite: not sent"
-        )
+def check_camera(camera: str, image, shape: tuple) -> None:
+    if not isinstance(image, np.ndarray) or image.shape != shape:
+        raise Refused(INVALID, f"observation[{field(camera)}] must be an array of shape {shape}")
+    if image.dtype != np.uint8 and not (
+        image.dtype == np.float32 and bool(np.isfinite(image).all()) and image.min() >= 0 and image.max() <= 1
+    ):
+        raise Refused(INVALID, f"observation[{field(camera)}] must be uint8, or float32 all finite in [0, 1]")
+
+
+# ------------------------------------------------------------------------------ actions
+@dataclass(frozen=True)
+class ActionBound:
+    """Where a served action may lie: per action dim, [low − m·(high − low), high + m·(high − low)]
+    around the checkpoint's action statistics (min/max, or q01/q99 where it has no min/max), with
+    m = `--action_margin`. Dims the checkpoint trained as relative (`relative`) are bounded as the
+    statistics describe them: the action minus the state it was computed from."""
+
+    low: torch.Tensor  # (action_dim,) float64
+    high: torch.Tensor
+    relative: torch.Tensor  # (action_dim,) bool
+
+    @classmethod
+    def of(cls, preprocessor, postprocessor, margin: float) -> "ActionBound":
+        """The bound of the checkpoint whose processors LeRobot loaded."""
+        unnormalizer = next((s for s in postprocessor.steps if isinstance(s, UnnormalizerProcessorStep)), None)
+        relative_step = next((s for s in preprocessor.steps if isinstance(s, RelativeActionsProcessorStep)), None)
+        if unnormalizer is None or relative_step is None:
+            raise ValueError("the checkpoint's processors are not CR's: no unnormalizer or relative-actions step")
+        stats = {k.removeprefix(f"{ACTION}."): v for k, v in unnormalizer.state_dict().items() if k.startswith(f"{ACTION}.")}  # fmt: skip
+        low_key, high_key = ("min", "max") if {"min", "max"} <= stats.keys() else ("q01", "q99")
+        if not {low_key, high_key} <= stats.keys():
+            raise ValueError(
+                "the checkpoint's postprocessor holds no action min/max or q01/q99: the server cannot "
+                "bound what it sends (save the processors with the dataset's stats)"
+            )
+        low, high = stats[low_key].double().flatten(), stats[high_key].double().flatten()
+        relative = torch.tensor(relative_step._build_mask(len(low)) if relative_step.enabled else [False] * len(low))  # fmt: skip
+        spread = margin * (high - low)
+        return cls(low - spread, high + spread, relative)
+
+    def check(self, actions: torch.Tensor, state: np.ndarray, timestep: int) -> None:
+        """Raise `UnsafeChunk` unless every action of the (n, action_dim) chunk is finite and
+        within the bound; `state` is the observation's float32 state. The comparison allows the
+        float32 rounding of an action (1e-6 of its size)."""
+        actions = actions.double()
+        not_finite = int((~torch.isfinite(actions)).any(dim=-1).sum())
+        if not_finite:
+            raise UnsafeChunk(f"the chunk for observation #{timestep} has {not_finite} of {len(actions)} actions not finite: not sent")  # fmt: skip
+        reference = torch.zeros(actions.shape[-1], dtype=torch.float64)
+        dims = min(len(state), len(reference))
+        reference[:dims] = torch.as_tensor(state[:dims], dtype=torch.float64)
+        measured = actions - torch.where(self.relative, reference, 0.0)
+        slack = 1e-6 * (1 + actions.abs())
+        outside = ((measured < self.low - slack) | (measured > self.high + slack)).any(dim=-1)
+        if outside.any():
+            raise UnsafeChunk(
+                f"the chunk for observation #{timestep} has {int(outside.sum())} of {len(actions)} actions "
+                "outside the checkpoint's action bound (--action_margin): not sent"
+            )
+
+
+def check_chunk(chunk: list[TimedAction], bound: ActionBound, state: np.ndarray, timestep: int) -> None:
+    """A chunk is sent only if every action in it is finite and within `bound`."""
+    bound.check(torch.stack([action.get_action() for action in chunk]), state, timestep)

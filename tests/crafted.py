@@ -183,3 +183,38 @@ def scalar(args: bytes = b"", op: bytes = pickle.REDUCE, after: bytes = b"") -> 
     """numpy's pickle of np.uint8(7), or a variant of it."""
     args = args or tuple_of(dtype(), data(b"\x07"))
     return global_("numpy._core.multiarray", "scalar") + args + op + after
+
+
+def shared_tuple_list(width: int = 4000, references: int = 5000) -> bytes:
+    """An observation holding a list of `references` memo references to one tuple of `width` Nones
+    (about 14 KB): a decoder that builds the shared tuple once per reference makes width x
+    references slots (20 million here, seconds and hundreds of MB)."""
+    shared = pickle.MARK + pickle.NONE * width + pickle.TUPLE + pickle.MEMOIZE
+    refs = pickle.BINGET + b"\x00"
+    items = pickle.EMPTY_LIST + pickle.MARK + shared + refs * (references - 1) + pickle.APPENDS
+    return observation(fields(front=items))
+
+
+def shared_bytes_arrays(size: int = 1 << 20, arrays: int = 1000) -> bytes:
+    """An observation holding `arrays` protocol 5 arrays whose data is one memoized bytes object of
+    `size` bytes (a 1 MB message): a decoder that copies the bytes into each array makes arrays x
+    size bytes (1 GB here)."""
+    frombuffer = global_("numpy._core.numeric", "_frombuffer") + pickle.MEMOIZE  # memo 0
+    first = frombuffer + pickle.MARK + data(bytes(size)) + pickle.MEMOIZE + numpy_dtype("u1") + pickle.MEMOIZE
+    first += pickle.MARK + integer(size) + pickle.TUPLE + pickle.MEMOIZE + text("C") + pickle.MEMOIZE + pickle.TUPLE
+    first += pickle.REDUCE  # memo 1 the bytes, 2 the dtype, 3 the shape, 4 the order
+    again = get(0) + pickle.MARK + get(1) + get(2) + get(3) + get(4) + pickle.TUPLE + pickle.REDUCE
+    items = pickle.EMPTY_LIST + pickle.MARK + first + again * (arrays - 1) + pickle.APPENDS
+    return observation(fields(front=items))
+
+
+def shared_array(references: int = 1000) -> bytes:
+    """An observation holding `references` memo references to one 1 MB array: a decoder that
+    rebuilds the shared array per reference makes a copy each time (1 GB here)."""
+    size = 1 << 20
+    array_ = (
+        global_("numpy._core.numeric", "_frombuffer") + pickle.MARK + data(bytes(size)) + numpy_dtype("u1")
+        + pickle.MARK + integer(size) + pickle.TUPLE + text("C") + pickle.TUPLE + pickle.REDUCE + pickle.MEMOIZE
+    )  # fmt: skip
+    items = pickle.EMPTY_LIST + pickle.MARK + array_ + get(0) * (references - 1) + pickle.APPENDS  # memo 0: the array
+    return observation(fields(front=items))

@@ -20,16 +20,16 @@ from lerobot.async_inference.helpers import (
     TimedObservation,
     raw_observation_to_observation,
 )
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.transport import services_pb2, services_pb2_grpc
 from lerobot.transport.utils import send_bytes_in_chunks
 from lerobot.utils.feature_utils import hw_to_dataset_features
 import crafted
-from tiny import tiny_config
+import loopback_robot
+from tiny import save_checkpoint
 
 from lerobot.policies.factory import make_pre_post_processors
 
-from lerobot_policy_cr import make_cr_pre_post_processors
+from lerobot_policy_cr import safe_pickle
 from lerobot_policy_cr.modeling_cr import CRPolicy
 from lerobot_policy_cr.policy_server import CRPolicyServerConfig, make_server
 
@@ -41,39 +41,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def save_checkpoint(
-    directory, adapter: bool, low: float = -1.0, high: float = 1.0, nan_actions: bool = False
-):
-    """A CR checkpoint with its processors (state and action quantiles q01 = low, q99 = high);
-    with `adapter`, a LoRA run's checkpoint on a base; with `nan_actions`, one whose action
-    projection has a NaN bias (every action it computes is NaN)."""
-    settings = {
-        "input_features": {
-            "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 48, 64)),
-            "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
-        },
-        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (2,))},
-        "tokenizer_max_length": 32,
-        "n_action_steps": 8,
-    }
-    config = tiny_config(**settings)
-    policy = CRPolicy(config)
-    if adapter:
-        base = directory.parent / "base"
-        policy.save_pretrained(base)
-        config = tiny_config(**settings, pretrained_path=str(base))
-        policy = CRPolicy.from_pretrained(base, config=config).wrap_with_peft(peft_cli_overrides={"r": 4})
-    if nan_actions:
-        torch.nn.init.constant_(policy.model.action_out_proj.bias, float("nan"))
-    policy.save_pretrained(directory)
-    stats = {
-        k: {"q01": torch.full((2,), low), "q99": torch.full((2,), high)}
-        for k in ("observation.state", "action")
-    }
-    for pipeline in make_cr_pre_post_processors(config, stats):
-        pipeline.save_pretrained(directory)
 
 
 @contextlib.contextmanager
@@ -404,22 +371,28 @@ def test_crafted_messages_neither_crash_stall_nor_tamper_with_the_server(tmp_pat
         robot.channel.close()
 
 
-def test_a_chunk_that_is_not_finite_is_never_sent(tmp_path, monkeypatch):
+@pytest.mark.parametrize(
+    "unsafe, logged",
+    [({"nan_actions": True}, "actions not finite: not sent"),
+     ({"action_bias": 1e3}, "actions outside the checkpoint's action bound (--action_margin): not sent")],
+    ids=["nan", "past the bound"],
+)  # fmt: skip
+def test_a_chunk_that_is_not_finite_or_past_the_bound_is_never_sent(tmp_path, monkeypatch, unsafe, logged):
+    """An action projection with a NaN bias, or one of 1e3 (the action's min/max are ±10): the
+    robot gets no chunk, the log says why."""
     checkpoint = tmp_path / "checkpoint"
-    save_checkpoint(checkpoint, adapter=False, nan_actions=True)
+    save_checkpoint(checkpoint, adapter=False, **unsafe)
     monkeypatch.chdir(tmp_path)
     with in_process_server(checkpoint, obs_queue_timeout=1.0) as (servicer, port):
-        logged = []
+        logged_lines = []
         servicer.logger.addHandler(handler := logging.Handler())
-        handler.emit = lambda record: logged.append(record.getMessage())
+        handler.emit = lambda record: logged_lines.append(record.getMessage())
         robot = Client(port)
         robot.start(checkpoint)
         robot.stub.SendObservations(observation_chunks())
         replies = [robot.stub.GetActions(services_pb2.Empty()) for _ in range(3)]
         assert all(not getattr(reply, "data", b"") for reply in replies)  # no chunk reached the robot
-        assert any("8 of 8 actions not finite: not sent" in line or "16 of 16" in line for line in logged), (
-            logged
-        )
+        assert any(f"8 of 8 {logged}" in line for line in logged_lines), logged_lines
         servicer.logger.removeHandler(handler)
         robot.channel.close()
 
@@ -486,3 +459,189 @@ def test_one_robot_at_a_time(tmp_path, monkeypatch):
         assert refusal(late.stub.SendPolicyInstructions, instructions(checkpoint)).code() == denied
         late.channel.close()
         intruder.channel.close()
+
+
+def test_lerobots_robot_client_drives_a_robot_through_the_server(tmp_path, monkeypatch):
+    """LeRobot's `RobotClient`, unchanged, with its own threads (`async_client`'s): instructions,
+    observations at 10 fps, chunks of 8 actions, each performed on the (simulated) arm."""
+    from lerobot.async_inference.configs import RobotClientConfig
+    from lerobot.async_inference.robot_client import RobotClient
+
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint)
+    monkeypatch.chdir(tmp_path)
+    with in_process_server(checkpoint) as (_, port):
+        arm = loopback_robot.LoopbackArmConfig(id="arm", calibration_dir=tmp_path / "calibration")
+        config = RobotClientConfig(
+            policy_type="cr", pretrained_name_or_path=str(checkpoint), robot=arm, actions_per_chunk=8,
+            task="move the dot to the left goal", server_address=f"127.0.0.1:{port}", fps=10,
+        )  # fmt: skip
+        client = RobotClient(config)
+        assert client.start()
+        threads = [
+            threading.Thread(target=client.receive_actions, daemon=True),
+            threading.Thread(target=client.control_loop, kwargs={"task": config.task}, daemon=True),
+        ]
+        for thread in threads:
+            thread.start()
+        time.sleep(6)
+        client.stop()
+        for thread in threads:
+            thread.join(timeout=30)
+    sent = client.robot.sent
+    assert len(sent) >= 10, len(sent)
+    assert all(set(action) == set(loopback_robot.JOINTS) for action in sent)
+    assert all(np.isfinite(list(action.values())).all() for action in sent)
+
+
+def heavy_instructions() -> bytes:
+    """Instructions that take the decoder as long as its limits allow (one opcode short of
+    `MAX_OPCODES`, a list of Nones as a feature's names): refused, after a full decode."""
+    nones = pickle.NONE * (safe_pickle.MAX_OPCODES - 40)
+    feature = crafted.fields(names=pickle.EMPTY_LIST + pickle.MARK + nones + pickle.APPENDS)
+    state = crafted.fields(
+        policy_type=crafted.text("cr"), pretrained_name_or_path=crafted.text("/ckpt"),
+        lerobot_features=crafted.fields(x=feature), actions_per_chunk=crafted.integer(8),
+        device=crafted.text("cpu"), rename_map=pickle.EMPTY_DICT,
+    )  # fmt: skip
+    return crafted.message(crafted.instance(crafted.HELPERS, "RemotePolicyConfig", state))
+
+
+ATTACKER = """
+import sys, threading, time
+import grpc
+from lerobot.transport import services_pb2, services_pb2_grpc
+
+port, heavy_file, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+heavy = services_pb2.PolicySetup(data=open(heavy_file, "rb").read())
+stop = time.monotonic() + seconds
+codes = {}
+
+def never_ends():
+    yield services_pb2.Observation(transfer_state=services_pb2.TransferState.TRANSFER_BEGIN, data=b"x")
+    time.sleep(max(0.0, stop - time.monotonic()))
+
+def attack():
+    channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=[("grpc.use_local_subchannel_pool", 1)])
+    stub = services_pb2_grpc.AsyncInferenceStub(channel)
+    while time.monotonic() < stop:
+        calls = [stub.SendObservations.future(never_ends()) for _ in range(6)]
+        calls += [stub.SendPolicyInstructions.future(heavy) for _ in range(6)]
+        calls += [stub.GetActions.future(services_pb2.Empty()) for _ in range(2)]
+        calls += [stub.Ready.future(services_pb2.Empty()) for _ in range(2)]
+        for call in calls:
+            error = call.exception(timeout=60)
+            name = "OK" if error is None else error.code().name
+            codes[name] = codes.get(name, 0) + 1
+
+threads = [threading.Thread(target=attack) for _ in range(6)]
+for thread in threads:
+    thread.start()
+for thread in threads:
+    thread.join()
+print(" ".join(f"{name}={count}" for name, count in sorted(codes.items())))
+"""
+
+
+def attackers(tmp_path, port: int, seconds: float) -> subprocess.Popen:
+    """Another process on this host: six connections, each keeping sixteen calls in flight for
+    `seconds` (streams that never end, instructions as slow to decode as the decoder allows,
+    GetActions, Ready); it prints the status codes it got."""
+    heavy = tmp_path / "heavy.pickle"
+    heavy.write_bytes(heavy_instructions())
+    command = [sys.executable, "-c", ATTACKER, str(port), str(heavy), str(seconds)]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def codes_of(process: subprocess.Popen) -> dict[str, int]:
+    output = process.communicate(timeout=120)[0].strip().splitlines()
+    return {name: int(count) for name, count in (item.split("=") for item in output[-1].split())}
+
+
+def test_no_other_client_stalls_the_session(tmp_path, monkeypatch):
+    """Under another process's load, every call of the robot's session is answered within a second
+    (each of the other's calls refused: PERMISSION_DENIED). On a free server the same load does
+    not hold up the robot's Ready: the checks of instructions take one worker at most (the
+    others refused at once: RESOURCE_EXHAUSTED), and the robot then opens its session."""
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint)
+    monkeypatch.chdir(tmp_path)
+    with in_process_server(checkpoint, obs_queue_timeout=1.0) as (servicer, port):
+        robot = Client(port)
+        robot.start(checkpoint)
+        before = robot.chunk()
+        load = attackers(tmp_path, port, seconds=12.0)
+        time.sleep(4.0)  # its interpreter started, its calls in flight
+        slowest = 0.0
+        for _ in range(5):
+            start = time.monotonic()
+            robot.stub.SendObservations(observation_chunks())
+            reply = robot.stub.GetActions(services_pb2.Empty())
+            slowest = max(slowest, time.monotonic() - start)
+            assert reply.data and len(pickle.loads(reply.data)) == 8
+        assert slowest < 1.0, slowest
+        robot.stub.Ready(services_pb2.Empty())  # the session ends: the server is free
+        time.sleep(0.5)
+        for _ in range(5):
+            start = time.monotonic()
+            robot.stub.Ready(services_pb2.Empty())
+            slowest = max(slowest, time.monotonic() - start)
+        assert slowest < 1.0, slowest
+        codes = codes_of(load)
+        assert codes["PERMISSION_DENIED"] > 100, codes
+        assert codes.get("RESOURCE_EXHAUSTED", 0) > 0, codes  # instructions checked one at a time
+        robot.start(checkpoint)
+        assert torch.equal(robot.chunk(), before)
+        robot.channel.close()
+
+
+def test_a_session_ends_whole(tmp_path, monkeypatch):
+    """A client that took the free server (one action a chunk, its joints under each other's
+    names) leaves an observation queued and goes silent: nothing it set outlives its session.
+    The robot, on a new connection from the same host, is served nothing until it sends its own
+    instructions, and then exactly what it was served before."""
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint)
+    monkeypatch.chdir(tmp_path)
+    with in_process_server(checkpoint, obs_queue_timeout=1.0, session_idle_timeout_s=1.0) as (servicer, port):
+        robot = Client(port)
+        robot.start(checkpoint)
+        before = robot.chunk()
+        robot.stub.Ready(services_pb2.Empty())  # the robot stops
+        robot.channel.close()
+        intruder = Client(port)
+        permuted = hw_to_dataset_features({"elbow.pos": float, "shoulder.pos": float, "front": (48, 64, 3)}, "observation", use_video=False)  # fmt: skip
+        intruder.start(checkpoint, lerobot_features=permuted, actions_per_chunk=1)
+        assert len(intruder.chunk()) == 1
+        intruder.stub.SendObservations(observation_chunks())  # queued when it leaves
+        intruder.channel.close()
+        time.sleep(1.5)  # silent past --session_idle_timeout_s
+        robot = Client(port)  # the same host, a new connection
+        precondition = grpc.StatusCode.FAILED_PRECONDITION
+        assert observe(robot.stub, pickle.dumps(TimedObservation(time.time(), 0, robot_observation(), True))) == precondition  # fmt: skip
+        assert servicer.lerobot_features is None and servicer.actions_per_chunk is None
+        assert servicer.policy is None and servicer.observation_queue.empty()
+        assert refusal(robot.stub.GetActions, services_pb2.Empty()).code() == precondition
+        robot.start(checkpoint)
+        assert torch.equal(robot.chunk(), before)
+        robot.channel.close()
+
+
+def test_an_integer_state_at_its_types_minimum_never_reaches_the_motors(tmp_path, monkeypatch):
+    """On a checkpoint with relative actions (a chunk is the state plus what the policy computes),
+    a numpy int64 at its minimum would have sent about -9.2e18: it is refused as the float32 the
+    policy reads, no chunk follows, and a genuine observation is served within the bound."""
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint, relative=True)
+    monkeypatch.chdir(tmp_path)
+    with in_process_server(checkpoint, obs_queue_timeout=1.0) as (servicer, port):
+        robot = Client(port)
+        robot.start(checkpoint)
+        for value in (np.int64(-(2**63)), np.int32(-(2**31)), np.int16(-(2**15))):
+            error = refusal(robot.stub.SendObservations, observation_chunks(**{"elbow.pos": value}))
+            assert error.code() == grpc.StatusCode.INVALID_ARGUMENT and "float32" in error.details()
+        assert not getattr(robot.stub.GetActions(services_pb2.Empty()), "data", b"")  # nothing queued
+        actions = robot.chunk()
+        state = torch.tensor([0.1, -0.3], dtype=torch.float64)
+        assert ((actions.double() - state).abs() <= servicer.bound.high.abs() + 1e-4).all()
+        robot.channel.close()

@@ -439,3 +439,43 @@ def test_a_memo_reference_may_share_what_real_messages_share():
         shared[: -len(crafted.global_("numpy", "dtype") + pickle.MEMOIZE) - 1] + pickle.TUPLE
     )
     assert value[:4] == ((48, 64), (48, 64), "k", "k") and value[4] == value[5] == np.dtype("u1")
+
+
+def decoding_cost(data: bytes) -> tuple[float, int, Exception | None]:
+    """Seconds, peak traced bytes and the refusal (or None) of decoding `data`."""
+    import tracemalloc
+
+    tracemalloc.start()
+    start, refusal = time.perf_counter(), None
+    try:
+        safe_pickle.loads(data, TimedObservation)
+    except safe_pickle.Refused as error:
+        refusal = error
+    seconds = time.perf_counter() - start
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return seconds, peak, refusal
+
+
+@pytest.mark.parametrize(
+    "attack", [crafted.shared_tuple_list, crafted.shared_bytes_arrays, crafted.shared_array],
+    ids=["shared tuples", "shared bytes", "shared arrays"],
+)  # fmt: skip
+def test_decoding_is_linear_in_the_message(attack):
+    """Memo references share a value; building it once per reference would grow a message by the
+    number of references (GBs from 1 MB). The decoder's time and memory stay within the bound
+    safe_pickle states: a refusal before the allocation that would pass it."""
+    data = attack()
+    seconds, peak, refusal = decoding_cost(data)
+    assert refusal is not None and seconds < 1.0
+    assert peak < 4 * len(data) + safe_pickle.BUILD_ALLOWANCE * 200, (peak, len(data))
+
+
+def test_genuine_messages_build_within_their_size():
+    """What the robot client sends spends fewer build units than it has bytes."""
+    for message in robot_messages():
+        for protocol in (4, 5):
+            data = pickle.dumps(message, protocol=protocol)
+            builder = safe_pickle.Builder(limit=len(data))
+            builder.build(safe_pickle.decode(data))
+            assert 0 < builder.spent <= len(data)

@@ -124,3 +124,42 @@ def eval_one_episode(checkpoint, env_flags: list[str], output_dir: Path, cwd, *p
         cwd=cwd,
     )
     return json.loads((output_dir / "eval_info.json").read_text())
+
+
+def save_checkpoint(
+    directory, adapter: bool = False, low: float = -1.0, high: float = 1.0, nan_actions: bool = False,
+    action_bias: float | None = None, relative: bool = False,
+):  # fmt: skip
+    """A served robot's CR checkpoint (a 48 x 64 camera 'front', a state and an action of 2) with its
+    processors: state and action quantiles q01 = low, q99 = high, min/max 10 times as wide. With
+    `adapter`, a LoRA run's checkpoint on a base; with `nan_actions` or `action_bias`, one whose
+    action projection has that bias (NaN: every action is NaN); with `relative`, one trained on
+    relative actions."""
+    from lerobot_policy_cr import make_cr_pre_post_processors
+    from lerobot_policy_cr.modeling_cr import CRPolicy
+
+    settings = {
+        "input_features": {
+            "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 48, 64)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+        },
+        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (2,))},
+        "tokenizer_max_length": 32,
+        "n_action_steps": 8,
+        "use_relative_actions": relative,
+    }
+    config = tiny_config(**settings)
+    policy = CRPolicy(config)
+    if adapter:
+        base = Path(directory).parent / "base"
+        policy.save_pretrained(base)
+        config = tiny_config(**settings, pretrained_path=str(base))
+        policy = CRPolicy.from_pretrained(base, config=config).wrap_with_peft(peft_cli_overrides={"r": 4})
+    if nan_actions or action_bias is not None:
+        torch.nn.init.constant_(policy.model.action_out_proj.bias, float("nan") if nan_actions else action_bias)
+    policy.save_pretrained(directory)
+    quantiles = {"q01": torch.full((2,), low), "q99": torch.full((2,), high)}
+    wide = {"min": torch.full((2,), 10 * low), "max": torch.full((2,), 10 * high)}
+    stats = {k: quantiles | wide for k in ("observation.state", "action")}
+    for pipeline in make_cr_pre_post_processors(config, stats):
+        pipeline.save_pretrained(directory)
