@@ -24,7 +24,11 @@ import torch
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType
-from lerobot.processor import RelativeActionsProcessorStep, UnnormalizerProcessorStep
+from lerobot.processor import (
+    AbsoluteActionsProcessorStep,
+    RelativeActionsProcessorStep,
+    UnnormalizerProcessorStep,
+)
 from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot.utils.feature_utils import build_dataset_frame
 
@@ -130,13 +134,15 @@ def check_features(features, served: PreTrainedConfig) -> None:
             names = feature["names"] or []
             if feature["dtype"] != "float32" or shape != tuple(wanted.shape) or len(names) != shape[0]:
                 raise Refused(INVALID, f"{key} declares {feature['dtype'][:16]!r} of shape {shape} with {len(names)} names; the served policy reads float32 {tuple(wanted.shape)}")  # fmt: skip
-        elif feature["dtype"] not in ("image", "video") or shape != camera_shape(served, key):
+        elif feature["dtype"] not in ("image", "video"):
+            raise Refused(INVALID, f"{key} is declared {feature['dtype'][:16]!r}: a camera's dtype is 'image' or 'video'")  # fmt: skip
+        elif shape != camera_shape(served, key):
             raise Refused(
                 INVALID,
                 f"{key} is declared {shape} (height, width, channels); the served policy was trained on "
                 f"{camera_shape(served, key)} images: set the camera to that resolution",
             )
-    joints = features[OBS_STATE]["names"] if OBS_STATE in features else []
+    joints = features[OBS_STATE]["names"]  # CR reads a state: checked above
     cameras = {key.removeprefix(IMAGE_PREFIX) for key in served.image_features}
     if len(set(joints)) != len(joints) or set(joints) & (cameras | {"task"}):
         raise Refused(INVALID, f"{OBS_STATE}'s names must be distinct and name no camera and not 'task'")
@@ -221,8 +227,8 @@ def check_camera(camera: str, image, shape: tuple) -> None:
 class ActionBound:
     """Where a served action may lie: per action dim, [low − m·(high − low), high + m·(high − low)]
     around the checkpoint's action statistics (min/max, or q01/q99 where it has no min/max), with
-    m = `--action_margin`. Dims the checkpoint trained as relative (`relative`) are bounded as the
-    statistics describe them: the action minus the state it was computed from."""
+    m = `--action_margin`. Dims the postprocessor makes absolute by adding the state (`relative`)
+    are bounded as the statistics describe them: the action minus that state."""
 
     low: torch.Tensor  # (action_dim,) float64
     high: torch.Tensor
@@ -232,9 +238,10 @@ class ActionBound:
     def of(cls, preprocessor, postprocessor, margin: float) -> "ActionBound":
         """The bound of the checkpoint whose processors LeRobot loaded."""
         unnormalizer = next((s for s in postprocessor.steps if isinstance(s, UnnormalizerProcessorStep)), None)
+        absolute = next((s for s in postprocessor.steps if isinstance(s, AbsoluteActionsProcessorStep)), None)
         relative_step = next((s for s in preprocessor.steps if isinstance(s, RelativeActionsProcessorStep)), None)
-        if unnormalizer is None or relative_step is None:
-            raise ValueError("the checkpoint's processors are not CR's: no unnormalizer or relative-actions step")
+        if unnormalizer is None or absolute is None or relative_step is None:
+            raise ValueError("the checkpoint's processors are not CR's: no unnormalizer or relative/absolute-actions step")  # fmt: skip
         stats = {k.removeprefix(f"{ACTION}."): v for k, v in unnormalizer.state_dict().items() if k.startswith(f"{ACTION}.")}  # fmt: skip
         low_key, high_key = ("min", "max") if {"min", "max"} <= stats.keys() else ("q01", "q99")
         if not {low_key, high_key} <= stats.keys():
@@ -243,7 +250,9 @@ class ActionBound:
                 "bound what it sends (save the processors with the dataset's stats)"
             )
         low, high = stats[low_key].double().flatten(), stats[high_key].double().flatten()
-        relative = torch.tensor(relative_step._build_mask(len(low)) if relative_step.enabled else [False] * len(low))  # fmt: skip
+        # The state is added back where the postprocessor adds it (LeRobot's own mask, as its
+        # AbsoluteActionsProcessorStep builds it).
+        relative = torch.tensor(relative_step._build_mask(len(low)) if absolute.enabled else [False] * len(low))  # fmt: skip
         spread = margin * (high - low)
         return cls(low - spread, high + spread, relative)
 

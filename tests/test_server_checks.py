@@ -17,6 +17,7 @@ from lerobot_policy_cr.policy_server import (
     OBSERVATION,
     READY,
     CRPolicyServerConfig,
+    RateLimitedLog,
     Session,
 )
 from lerobot_policy_cr.server_checks import (
@@ -159,6 +160,7 @@ BAD_OBSERVATIONS = {
     "joint uint64 maximum": values(**{"elbow.pos": np.uint64(2**64 - 1)}),
     "joint int past float32": values(**{"elbow.pos": 2**200}),
     "joint float64 past float32": values(**{"elbow.pos": 1e39}),
+    "joint int past every float": values(**{"elbow.pos": 2**1100}),
     "timestamp int64 minimum": {"timestamp": np.int64(-(2**63))},
 }
 
@@ -192,11 +194,35 @@ def test_a_chunk_is_sent_only_finite_and_within_the_bound():
     for actions, message in (
         ([[0.0, float("nan")], [0.0, 1.0]], "1 of 2 actions not finite"),
         ([[0.0, float("inf")]], "1 of 1 actions not finite"),
+        ([[float("nan"), 0.0], [0.0, float("nan")], [0.0, 1.0]], "2 of 3 actions not finite"),
+        ([[float("nan"), float("nan")], [0.0, 1.0], [0.0, 1.0]], "1 of 3 actions not finite"),
         ([[1.01, 1.0], [0.0, 1.0], [0.0, -0.01]], "2 of 3 actions outside"),
         ([[0.0, 9.2e18]], "1 of 1 actions outside"),
     ):
         with pytest.raises(UnsafeChunk, match=message):
             check_chunk(chunk_of(*actions), ABSOLUTE, state, 0)
+
+
+def test_a_refused_chunk_names_its_observation_and_the_count():
+    with pytest.raises(UnsafeChunk) as refusal:
+        check_chunk(chunk_of([0.0, 9.0], [0.0, 1.0]), ABSOLUTE, np.zeros(2, np.float32), 42)
+    assert str(refusal.value) == (
+        "the chunk for observation #42 has 1 of 2 actions outside the checkpoint's action bound "
+        "(--action_margin): not sent"
+    )
+    with pytest.raises(UnsafeChunk) as refusal:
+        check_chunk(chunk_of([float("nan"), 0.0]), ABSOLUTE, np.zeros(2, np.float32), 7)
+    assert str(refusal.value) == "the chunk for observation #7 has 1 of 1 actions not finite: not sent"
+
+
+def test_the_bound_allows_float32_rounding_and_no_more():
+    """1e-6 of the action's size (float32 keeps 6 to 7 digits): at 1000, 1.001e-3 past the edge."""
+    bound = ActionBound(low=torch.tensor([-1000.0]).double(), high=torch.tensor([1000.0]).double(), relative=torch.tensor([False]))  # fmt: skip
+    state = np.zeros(1, np.float32)
+    check_chunk(chunk_of([1000.0 + 1.0005e-3], [-1000.0 - 1.0005e-3]), bound, state, 0)
+    for past in (1000.0 + 1.0015e-3, -1000.0 - 1.0015e-3):
+        with pytest.raises(UnsafeChunk):
+            bound.check(torch.tensor([[past]], dtype=torch.float64), state, 0)
 
 
 def test_relative_dims_are_bounded_from_the_state():
@@ -220,27 +246,205 @@ def test_the_bound_comes_from_the_checkpoints_action_statistics():
     """min/max widened by the margin on each side; q01/q99 where there is no min/max; the
     relative mask of the checkpoint's relative step (exclude_joints by name)."""
     from lerobot.configs.types import NormalizationMode
-    from lerobot.processor import RelativeActionsProcessorStep, UnnormalizerProcessorStep
+    from lerobot.processor import (
+        AbsoluteActionsProcessorStep,
+        RelativeActionsProcessorStep,
+        UnnormalizerProcessorStep,
+    )
 
     action = {"action": PolicyFeature(FeatureType.ACTION, (3,))}
     norm = {FeatureType.ACTION: NormalizationMode.QUANTILES}
     stats = {"min": [-2.0, 0.0, 1.0], "max": [2.0, 10.0, 1.0], "q01": [-1.0, 1.0, 1.0], "q99": [1.0, 9.0, 1.0]}
     relative = RelativeActionsProcessorStep(enabled=True, exclude_joints=["gripper"], action_names=["x", "y", "gripper"])  # fmt: skip
     unnormalizer = UnnormalizerProcessorStep(features=action, norm_map=norm, stats={"action": stats})
-    bound = ActionBound.of(Processors(relative), Processors(unnormalizer), margin=0.25)
+    absolute = AbsoluteActionsProcessorStep(enabled=True, relative_step=relative)
+    bound = ActionBound.of(Processors(relative), Processors(unnormalizer, absolute), margin=0.25)
     assert torch.equal(bound.low, torch.tensor([-3.0, -2.5, 1.0], dtype=torch.float64))
     assert torch.equal(bound.high, torch.tensor([3.0, 12.5, 1.0], dtype=torch.float64))
     assert bound.relative.tolist() == [True, True, False]
     quantiles = {k: v for k, v in stats.items() if k.startswith("q")}
     unnormalizer = UnnormalizerProcessorStep(features=action, norm_map=norm, stats={"action": quantiles})
-    bound = ActionBound.of(Processors(RelativeActionsProcessorStep()), Processors(unnormalizer), margin=0.0)
+    off = AbsoluteActionsProcessorStep(enabled=False)
+    bound = ActionBound.of(Processors(relative), Processors(unnormalizer, off), margin=0.0)
     assert bound.low.tolist() == [-1.0, 1.0, 1.0] and bound.high.tolist() == [1.0, 9.0, 1.0]
-    assert bound.relative.tolist() == [False, False, False]  # relative actions disabled
+    assert bound.relative.tolist() == [False, False, False]  # no state added back: none taken off
     bare = UnnormalizerProcessorStep(features=action, norm_map=norm, stats={"action": {"mean": [0.0] * 3}})
-    with pytest.raises(ValueError, match="no action min/max or q01/q99"):
-        ActionBound.of(Processors(RelativeActionsProcessorStep()), Processors(bare), margin=0.1)
-    with pytest.raises(ValueError, match="not CR's"):
-        ActionBound.of(Processors(), Processors(bare), margin=0.1)
+    with pytest.raises(ValueError) as error:
+        ActionBound.of(Processors(relative), Processors(bare, off), margin=0.1)
+    assert str(error.value) == (
+        "the checkpoint's postprocessor holds no action min/max or q01/q99: the server cannot bound "
+        "what it sends (save the processors with the dataset's stats)"
+    )
+    for pre, post in (((), (bare, off)), ((relative,), (bare,)), ((relative,), (off,))):
+        with pytest.raises(ValueError) as error:
+            ActionBound.of(Processors(*pre), Processors(*post), margin=0.1)
+        assert str(error.value) == "the checkpoint's processors are not CR's: no unnormalizer or relative/absolute-actions step"  # fmt: skip
+
+
+# The exact words of each refusal: what the client is told (the field, its type and size, the
+# fix), never its value.
+INSTRUCTION_REFUSALS = {
+    'policy_type': "policy_type is a str of 4, not 'cr': this server serves only 'cr'",
+    'path': 'pretrained_name_or_path (a str of 10) is not served here: start the client with --pretrained_name_or_path=/srv/cr',
+    'device': "device (a str of 4) is not this server's 'cpu'; pass --policy_device=cpu",
+    'chunk 0': "actions_per_chunk (a int) must be an int from 1 to the policy's chunk_size 16",
+    'chunk over H': "actions_per_chunk (a int) must be an int from 1 to the policy's chunk_size 16",
+    'chunk bool': "actions_per_chunk (a bool) must be an int from 1 to the policy's chunk_size 16",
+    'chunk float': "actions_per_chunk (a float) must be an int from 1 to the policy's chunk_size 16",
+    'rename': 'rename_map must map str to str',
+    'features not a dict': "lerobot_features must be hw_to_dataset_features' dict {key: {dtype, shape, names}}",
+    'feature shape': "lerobot_features must be hw_to_dataset_features' dict {key: {dtype, shape, names}}",
+    'feature names': "lerobot_features must be hw_to_dataset_features' dict {key: {dtype, shape, names}}",
+    'no state': "lerobot_features lacks 'observation.state', an input of the served policy",
+    'state shape': "observation.state declares 'float32' of shape (3,) with 2 names; the served policy reads float32 (2,)",
+    'camera resolution': 'observation.images.front is declared (16000, 16000, 3) (height, width, channels); the served policy was trained on (48, 64, 3) images: set the camera to that resolution',
+    'state names': "observation.state declares 'float32' of shape (2,) with 3 names; the served policy reads float32 (2,)",
+    'extra camera': "lerobot_features has 'observation.images.top', which the served policy does not read (['observation.images.front', 'observation.state'])",
+    'a camera renamed onto the served one': "rename_map must rename nothing: LeRobot's server reads each feature by the name the robot declares; name the robot's cameras and state as the checkpoint does",
+    'a state renamed onto the served one': "rename_map must rename nothing: LeRobot's server reads each feature by the name the robot declares; name the robot's cameras and state as the checkpoint does",
+    'the state renamed away': "rename_map must rename nothing: LeRobot's server reads each feature by the name the robot declares; name the robot's cameras and state as the checkpoint does",
+    'the task renamed onto the state': "rename_map must rename nothing: LeRobot's server reads each feature by the name the robot declares; name the robot's cameras and state as the checkpoint does",
+    'a float feature beside the state': "lerobot_features has 'observation.environment_state', which the served policy does not read (['observation.images.front', 'observation.state'])",
+    'a state declared as an image': "observation.state declares 'image' of shape (2,) with 2 names; the served policy reads float32 (2,)",
+    'a camera declared as float32': "observation.images.front is declared 'float32': a camera's dtype is 'image' or 'video'",
+    'a joint named twice': "observation.state's names must be distinct and name no camera and not 'task'",
+    'a joint named as the camera': "observation.state's names must be distinct and name no camera and not 'task'",
+    'a joint named task': "observation.state's names must be distinct and name no camera and not 'task'",
+    'a shape of no dims': "lerobot_features must be hw_to_dataset_features' dict {key: {dtype, shape, names}}",
+}
+OBSERVATION_REFUSALS = {
+    'timestamp nan': 'timestamp (a float) must be Unix seconds from 0 to 2^32',
+    'timestamp str': 'timestamp (a str of 1) must be Unix seconds from 0 to 2^32',
+    'timestep negative': 'timestep (a int) must be an int from 0 to 2^31, must_go a bool',
+    'timestep float': 'timestep (a float) must be an int from 0 to 2^31, must_go a bool',
+    'must_go int': 'timestep (a int) must be an int from 0 to 2^31, must_go a bool',
+    'not a dict': 'observation must be a dict with str keys',
+    'key not str': 'observation must be a dict with str keys',
+    'task not str': "observation['task'] is a int: a str of at most --max_task_chars=1000",
+    'camera missing': 'observation lacks 1 and adds 0 of the keys its instructions declared',
+    'camera shape': "observation['front'] must be an array of shape (48, 64, 3)",
+    'camera a list': "observation['front'] must be an array of shape (48, 64, 3)",
+    'joint a str': "observation['elbow.pos'] is a str of 3, not a number",
+    'joint a bool': "observation['elbow.pos'] is a bool, not a number",
+    'joint nan': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
+    'joint inf': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
+    'joint 1e30': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
+    'joint missing': 'observation lacks 1 and adds 0 of the keys its instructions declared',
+    'key undeclared': 'observation lacks 0 and adds 1 of the keys its instructions declared',
+    'timestamp -1e300': 'timestamp (a float) must be Unix seconds from 0 to 2^32',
+    'timestep 10^30': 'timestep (a int) must be an int from 0 to 2^31, must_go a bool',
+    'task too long': "observation['task'] is a str of 1001: a str of at most --max_task_chars=1000",
+    'image nan': "observation['front'] must be uint8, or float32 all finite in [0, 1]",
+    'image over 1': "observation['front'] must be uint8, or float32 all finite in [0, 1]",
+    'image uint16': "observation['front'] must be uint8, or float32 all finite in [0, 1]",
+    'image float64': "observation['front'] must be uint8, or float32 all finite in [0, 1]",
+    'joint int64 minimum': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
+    'joint int32 minimum': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
+    'joint int16 minimum': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
+    'joint uint64 maximum': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
+    'joint int past float32': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
+    'joint float64 past float32': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
+    'joint int past every float': 'observation.state holds an integer float32 cannot hold',
+    'timestamp int64 minimum': 'timestamp (a int64) must be Unix seconds from 0 to 2^32',
+}
+
+
+def test_each_refusal_says_what_failed_and_the_fix_in_exact_words():
+    for case, (overrides, _) in BAD_INSTRUCTIONS.items():
+        with pytest.raises(Refused) as refusal:
+            check_instructions(instructions(**overrides), SERVER, SERVED)
+        assert refusal.value.message == INSTRUCTION_REFUSALS[case], case
+        assert str(refusal.value) == refusal.value.message
+    for case, overrides in BAD_OBSERVATIONS.items():
+        with pytest.raises(Refused) as refusal:
+            check_observation(observation(**overrides), FEATURES, SERVER)
+        assert refusal.value.message == OBSERVATION_REFUSALS[case], case
+    with pytest.raises(Refused) as refusal:
+        check_observation(observation(), None, SERVER)
+    assert refusal.value.message == "send policy instructions before observations"
+
+
+def test_the_edges_of_each_range_pass():
+    """The last value inside each limit passes, the first outside is refused."""
+    for chunk in (1, SERVED.chunk_size):
+        check_instructions(instructions(actions_per_chunk=chunk), SERVER, SERVED)
+    check_instructions(instructions(lerobot_features=FEATURES | {"observation.images.front": FEATURES["observation.images.front"] | {"dtype": "video"}}), SERVER, SERVED)  # fmt: skip
+    for fields in ({"timestamp": 0.0}, {"timestamp": 2.0**32 - 1}, {"timestep": 0}, {"timestep": 2**31 - 1}):
+        check_observation(observation(**fields), FEATURES, SERVER)
+    for fields in ({"timestamp": 2.0**32}, {"timestep": 2**31}):
+        with pytest.raises(Refused):
+            check_observation(observation(**fields), FEATURES, SERVER)
+    check_observation(observation(**values(task="x" * SERVER.max_task_chars)), FEATURES, SERVER)
+    without_task = {k: v for k, v in observation().observation.items() if k != "task"}
+    check_observation(observation(observation=without_task), FEATURES, SERVER)
+    edges = np.zeros((48, 64, 3), np.float32)
+    edges[0, 0, 0] = 1.0
+    check_observation(observation(**values(front=edges)), FEATURES, SERVER)
+    for value in (1e4, -1e4):
+        check_observation(observation(**values(**{"elbow.pos": value})), FEATURES, SERVER)
+    with pytest.raises(Refused):
+        check_observation(observation(**values(**{"elbow.pos": 10_001.0})), FEATURES, SERVER)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_a_value_past_float32_is_refused_quietly():
+    """Past float32's range the conversion gives inf (no overflow warning in the server's log);
+    past every float it raises, and that is refused too."""
+    for value in (1e39, 2**200, 2**1100):
+        with pytest.raises(Refused) as refusal:
+            check_observation(observation(**values(**{"elbow.pos": value})), FEATURES, SERVER)
+        assert refusal.value.code == INVALID
+    assert refusal.value.message == "observation.state holds an integer float32 cannot hold"
+
+
+def test_a_key_is_named_only_when_short_and_printable():
+    from lerobot_policy_cr.server_checks import field
+
+    assert field("k" * 64) == repr("k" * 64)
+    assert field("k" * 65) == "a key that is a str of 65"
+    assert field("a\x00b") == "a key that is a str of 3"
+    assert field(7) == "a key that is a int"
+
+
+def test_a_feature_is_well_formed_as_hw_to_dataset_features_writes_one():
+    from lerobot_policy_cr.server_checks import well_formed_feature
+
+    good = {"dtype": "float32", "shape": (1,), "names": ["a"]}
+    assert well_formed_feature(good) and well_formed_feature(good | {"names": None, "shape": [2, 3]})
+    for bad in ({"shape": (1,)}, good | {"dtype": 3}, good | {"shape": ()}, good | {"shape": (0,)},
+                good | {"shape": ("2",)}, good | {"shape": (True,)}, good | {"shape": 2}, good | {"names": ("a",)},
+                good | {"names": [1]}, [good]):  # fmt: skip
+        assert not well_formed_feature(bad), bad
+
+
+def test_a_rename_map_that_is_not_str_to_str_is_refused():
+    from lerobot_policy_cr.server_checks import check_rename_map
+
+    check_rename_map({})
+    long_dtype = "x" * 40
+    for key, shape in ((STATE, (2,)), ("observation.images.front", (48, 64, 3))):
+        with pytest.raises(Refused) as refusal:
+            features = FEATURES | {key: FEATURES[key] | {"dtype": long_dtype}}
+            check_instructions(instructions(lerobot_features=features), SERVER, SERVED)
+        assert repr("x" * 16) in refusal.value.message and repr("x" * 17) not in refusal.value.message
+    for bad in ({1: "a"}, {"a": 1}, [("a", "a")], None):
+        with pytest.raises(Refused) as refusal:
+            check_rename_map(bad)
+        assert refusal.value.message == "rename_map must map str to str"
+
+
+def test_a_bound_from_min_and_max_alone():
+    from lerobot.configs.types import NormalizationMode
+    from lerobot.processor import (
+        AbsoluteActionsProcessorStep,
+        RelativeActionsProcessorStep,
+        UnnormalizerProcessorStep,
+    )
+
+    action = {"action": PolicyFeature(FeatureType.ACTION, (1,))}
+    unnormalizer = UnnormalizerProcessorStep(features=action, norm_map={FeatureType.ACTION: NormalizationMode.MIN_MAX}, stats={"action": {"min": [0.0], "max": [2.0]}})  # fmt: skip
+    bound = ActionBound.of(Processors(RelativeActionsProcessorStep()), Processors(unnormalizer, AbsoluteActionsProcessorStep()), 0.5)  # fmt: skip
+    assert bound.low.tolist() == [-1.0] and bound.high.tolist() == [3.0]
 
 
 class Clock:
@@ -340,3 +544,65 @@ def test_a_session_ends_whole_and_the_next_starts_from_nothing():
     clock.now = 11.0  # the intruder went quiet: its session ends when the robot asks
     assert refused(session, ROBOT_AGAIN, OBSERVATION) == grpc.StatusCode.FAILED_PRECONDITION
     assert ends.count == 2 and session.peer is None
+
+
+def test_a_silent_session_ends_only_when_another_client_asks():
+    """Its own client, back after any silence, finds its session; opening it again (its own
+    instructions) is one more call of the same session."""
+    clock = Clock()
+    session = Session(idle_timeout_s=10.0, clock=clock)
+    ticket = session.open(ROBOT)
+    session.leave(ticket)
+    clock.now = 100.0
+    assert session.open(ROBOT) == ticket and session.calls == 1  # silent 100 s, no one else asked
+    session.leave(ticket)
+    assert session.enter(ROBOT, OBSERVATION) == ticket  # one call in flight
+    assert session.open(ROBOT) == ticket and session.calls == 2
+    session.leave(ticket)
+    clock.now = 200.0
+    assert refused(session, OTHER, ACTIONS) == DENIED  # a call still in flight
+    session.leave(ticket)
+    clock.now = 205.0
+    with pytest.raises(Refused) as refusal:
+        session.open(OTHER)  # quiet for 5 s only
+    assert refusal.value.message == "another client opened a session first"
+    clock.now = 210.5
+    assert session.open(OTHER) != ticket
+
+
+def test_the_session_refusals_name_what_ends_a_session():
+    session = Session(idle_timeout_s=2.5)
+    with pytest.raises(Refused) as refusal:
+        session.enter(OTHER, ACTIONS)
+    assert refusal.value.message == "send policy instructions first: no session is open"
+    session.open(ROBOT)
+    with pytest.raises(Refused) as refusal:
+        session.enter(OTHER, READY)
+    assert refusal.value.message == (
+        "this server is serving another client's session; it ends when that client sends Ready, "
+        "closes its channel or is silent for --session_idle_timeout_s=2.5"
+    )
+
+
+def test_a_flood_of_refusals_writes_a_few_lines_a_second():
+    class Lines:
+        def __init__(self):
+            self.lines = []
+
+        def warning(self, line):
+            self.lines.append(line)
+
+    clock, logger = Clock(), Lines()
+    log = RateLimitedLog(logger, per_second=3, clock=clock)
+    for index in range(10):
+        log(f"refused {index}")
+    assert logger.lines == ["refused 0", "refused 1", "refused 2"]
+    clock.now = 0.999
+    log("refused 10")
+    assert len(logger.lines) == 3
+    clock.now = 1.0
+    log("refused 11")
+    assert logger.lines[3:] == ["8 more refusals in the last second were not logged", "refused 11"]
+    clock.now = 2.5
+    log("refused 12")  # nothing was dropped in the last window: no count line
+    assert logger.lines[5:] == ["refused 12"]
