@@ -17,16 +17,18 @@ A checkpoint passes when
 - each processor step is named only by a registry name among the steps CR writes (π0.5's own
   prompt and tokenizer steps too, for a π0.5 base), with a `config` dict and, where it has one, a
   `state_file` that is a plain `.safetensors` file name of the checkpoint;
-- an adapter's adapter_config.json names a base other than the checkpoint itself.
+- an adapter's adapter_config.json names a base other than the checkpoint itself, and no regular
+  expression but CR's default targets (PEFT matches them against every module name).
 Safetensors files hold tensors only and are read as such.
 """
 
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
-from .adapters import ADAPTER_CONFIG_FILE
+from .adapters import ADAPTER_CONFIG_FILE, default_targets
 from .checkpoints import checkpoint_file
 
 CONFIG_FILE = "config.json"
@@ -45,6 +47,8 @@ CR_STEPS = {
 }  # fmt: skip
 PI05_STEPS = {PREPROCESSOR_FILE: {"pi05_prepare_state_tokenizer_processor_step", "tokenizer_processor"}}
 STEP_FIELDS = {"registry_name", "config", "state_file"}
+CR_TARGET_REGEXES = {default_targets(use_thoughts)["target_modules"] for use_thoughts in (True, False)}
+PLAIN_NAME = re.compile(r"[A-Za-z0-9_.]{1,200}")
 POLICY_TYPES = ("cr", "pi05")
 
 
@@ -105,12 +109,33 @@ def is_plain_state_file(name) -> bool:
 
 
 def adapter_refusals(adapter, name_or_path: str) -> list[str]:
+    """The base must be another checkpoint; PEFT runs each regular expression of the config over
+    every module name, and a stranger's may never end (catastrophic backtracking holds the GIL):
+    only CR's default targets are a regex, other targets a list of module names."""
     base = adapter.get("base_model_name_or_path") if isinstance(adapter, dict) else None
     if not isinstance(base, str) or not base:
         return [f"{ADAPTER_CONFIG_FILE}: 'base_model_name_or_path' names no base"]
     if same_checkpoint(base, name_or_path):
         return [f"{ADAPTER_CONFIG_FILE}: 'base_model_name_or_path' names the checkpoint itself"]
-    return []
+    return pattern_refusals(adapter)
+
+
+def pattern_refusals(adapter: dict) -> list[str]:
+    """The regular expressions of a PEFT config (`adapter_refusals`), checked on a run's own
+    --peft flags too, so that no run writes an adapter it could not load back."""
+    refusals = []
+    for name in ("target_modules", "exclude_modules"):
+        value = adapter.get(name)
+        if not (value is None or isinstance(value, str) and value in CR_TARGET_REGEXES or is_list_of_names(value)):
+            refusals.append(f"{ADAPTER_CONFIG_FILE}: {name!r} is a regular expression other than CR's default targets: list the module names instead")  # fmt: skip
+    for name in ("rank_pattern", "alpha_pattern", "layers_pattern"):
+        if adapter.get(name):
+            refusals.append(f"{ADAPTER_CONFIG_FILE}: {name!r} holds regular expressions: CR's adapters have none")
+    return refusals
+
+
+def is_list_of_names(value) -> bool:
+    return isinstance(value, list | tuple | set) and all(isinstance(v, str) and PLAIN_NAME.fullmatch(v) for v in value)
 
 
 def same_checkpoint(a: str, b: str) -> bool:

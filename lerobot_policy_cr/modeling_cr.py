@@ -33,7 +33,7 @@ from torch import Tensor, nn
 
 from .adapters import adapter_config, add_adapter, check_same_adapter, default_targets
 from .backbone import CRPaliGemmaWithExpert, gemma_config
-from .check_checkpoint import refuse_unsafe
+from .check_checkpoint import pattern_refusals, refuse_unsafe
 from .checkpoints import HUB_KWARGS, load_policy, load_teacher, save_training_checkpoint
 from .configuration_cr import CRConfig
 from .ema import EMA, teacher_copy
@@ -633,6 +633,8 @@ class CRPolicy(PI05Policy):
             logging.info("CR: the adapter was loaded with the checkpoint; training goes on with it.")
             return self
         self._validate_peft_config(requested)
+        if refusals := pattern_refusals(requested.to_dict()):
+            raise ValueError(f"--peft: {refusals[0].removeprefix('adapter_config.json: ')} (a checkpoint's is refused when loaded)")  # fmt: skip
         base = str(self.config.pretrained_path)
         requested.base_model_name_or_path = str(Path(base).resolve()) if os.path.isdir(base) else base
         add_adapter(self.model, requested)

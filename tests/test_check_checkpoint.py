@@ -178,3 +178,30 @@ def test_the_command_reports_file_by_file(genuine, tmp_path, capsys):
     assert check_checkpoint.main([str(tmp_path / "empty")]) == 1
     assert "not a checkpoint" in capsys.readouterr().out
     assert check_checkpoint.main([]) == 2
+
+
+def test_an_adapter_names_no_regular_expression_but_crs_default_targets(tmp_path):
+    """PEFT runs an adapter config's regular expressions over every module name: `(.*)*x`
+    backtracks for hours on one name with the GIL held."""
+    from lerobot_policy_cr.adapters import default_targets
+
+    def adapter(**fields) -> dict:
+        return {"peft_type": "LORA", "base_model_name_or_path": str(tmp_path / "base")} | fields
+
+    passing = (
+        adapter(target_modules=default_targets(True)["target_modules"]),
+        adapter(target_modules=default_targets(False)["target_modules"], exclude_modules=["action_out_proj"]),
+        adapter(target_modules=["q_proj", "gemma_expert.model.layers.0.self_attn.v_proj"], rank_pattern={}),
+    )
+    for config in passing:
+        assert check_checkpoint.adapter_refusals(config, str(tmp_path)) == []
+    refused = {
+        "target_modules": adapter(target_modules="(.*)*x"),
+        "exclude_modules": adapter(exclude_modules="(a+)+$"),
+        "rank_pattern": adapter(rank_pattern={"(.*)*x": 4}),
+        "alpha_pattern": adapter(alpha_pattern={"(.*)*x": 4}),
+        "layers_pattern": adapter(layers_pattern="(.*)*x"),
+    }
+    for name, config in refused.items():
+        assert [f"adapter_config.json: {name!r}" in line for line in check_checkpoint.adapter_refusals(config, str(tmp_path))] == [True], name  # fmt: skip
+    assert check_checkpoint.adapter_refusals(adapter(target_modules=["a(.*)*"]), str(tmp_path))

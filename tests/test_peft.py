@@ -126,6 +126,23 @@ def test_adapter_checkpoint_with_wrong_keys_fails(tmp_path):
         CRPolicy.from_pretrained(tmp_path / "run")
 
 
+def test_a_run_cannot_write_an_adapter_it_could_not_load_back(tmp_path):
+    """A regular expression other than CR's default targets is refused in a checkpoint
+    (check_checkpoint.py), so a run refuses it at start; module names are fine."""
+    base = CRPolicy(tiny_config())
+    base.save_pretrained(tmp_path / "base")
+    config = tiny_config(pretrained_path=str(tmp_path / "base"))
+    with pytest.raises(ValueError, match="--peft: 'target_modules' is a regular expression other than CR's default"):
+        CRPolicy.from_pretrained(tmp_path / "base", config=config).wrap_with_peft(
+            peft_cli_overrides=LORA | {"target_modules": "(.*)*x"}
+        )
+    named = CRPolicy.from_pretrained(tmp_path / "base", config=config).wrap_with_peft(
+        peft_cli_overrides=LORA | {"target_modules": ["action_in_proj", "action_out_proj"]}
+    )
+    named.save_pretrained(tmp_path / "run")
+    assert CRPolicy.from_pretrained(tmp_path / "run").config.type == "cr"
+
+
 def test_use_peft_is_refused_with_the_way_to_train_an_adapter():
     with pytest.raises(ValueError, match="policy.use_peft=true: CR saves and loads its PEFT adapter itself"):
         tiny_config(use_peft=True)
