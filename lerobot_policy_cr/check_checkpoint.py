@@ -19,7 +19,8 @@ A checkpoint passes when
   `state_file` that is a plain `.safetensors` file name of the checkpoint;
 - an adapter's adapter_config.json names a base other than the checkpoint itself, and no regular
   expression but CR's default targets (PEFT matches them against every module name).
-Safetensors files hold tensors only and are read as such.
+Safetensors files hold tensors only and are read as such; a config that would build a network over
+twice the size of its weights file is refused before it is built (`checkpoints.refuse_oversized`).
 """
 
 import json

@@ -16,7 +16,9 @@ one: it begins a new run, so the base's step counter and noise stream are not lo
 teacher starts as the loaded student.
 """
 
+import copy
 import logging
+import math
 import os
 from pathlib import Path
 
@@ -24,6 +26,7 @@ import torch
 from huggingface_hub import _CACHED_NO_EXIST, hf_hub_download, save_torch_state_dict, try_to_load_from_cache
 from huggingface_hub.errors import LocalEntryNotFoundError, RemoteEntryNotFoundError
 from lerobot.utils.import_utils import require_package
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
@@ -128,12 +131,33 @@ def load_policy(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwa
     """
     if checkpoint_file(name_or_path, ADAPTER_CONFIG_FILE, hub_kwargs, required=False):
         return load_adapter_checkpoint(policy_class, name_or_path, config, hub_kwargs, policy_kwargs)
+    student_file = checkpoint_file(name_or_path, STUDENT_FILE, hub_kwargs, required=True)
+    refuse_oversized(policy_class, config, policy_kwargs, student_file)
     policy = policy_class(config, **policy_kwargs)
-    state = load_file(checkpoint_file(name_or_path, STUDENT_FILE, hub_kwargs, required=True))
-    load_student_state(policy, state, name_or_path)
+    load_student_state(policy, load_file(student_file), name_or_path)
     if config.verification_enabled:
         policy._teacher_file = checkpoint_file(name_or_path, TEACHER_FILE, hub_kwargs, required=False)
     return policy
+
+
+def refuse_oversized(policy_class, config, policy_kwargs: dict, student_file: str) -> None:
+    """Refuse, before anything is allocated, a config that builds a network of more than twice the
+    elements of its weights file (counted on the meta device and in the file's header): a few
+    changed digits of a checkpoint's config.json (vocab_size, latent_dim) would otherwise have the
+    loader claim all memory before the strict load finds the mismatch. Twice leaves room for what
+    a warm start adds (the thought interface, the embedding π0.5's file stores once)."""
+    on_meta = copy.copy(config)
+    on_meta.device = "meta"
+    with torch.random.fork_rng(devices=[]), torch.device("meta"):  # the run's random stream untouched
+        shell = policy_class(on_meta, **policy_kwargs)
+    needed = sum(t.numel() for t in shell.state_dict().values())
+    with safe_open(student_file, framework="pt") as weights:
+        held = sum(math.prod(weights.get_slice(k).get_shape()) for k in weights.keys())
+    if needed > 2 * held + 2**20:
+        raise ValueError(
+            f"The config describes a network of {needed:,} elements; {student_file} holds {held:,}: "
+            "the config does not belong to these weights (refused before building it)"
+        )
 
 
 def load_student_state(policy, state: dict[str, Tensor], source) -> list[str]:

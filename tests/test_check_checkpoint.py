@@ -205,3 +205,12 @@ def test_an_adapter_names_no_regular_expression_but_crs_default_targets(tmp_path
     for name, config in refused.items():
         assert [f"adapter_config.json: {name!r}" in line for line in check_checkpoint.adapter_refusals(config, str(tmp_path))] == [True], name  # fmt: skip
     assert check_checkpoint.adapter_refusals(adapter(target_modules=["a(.*)*"]), str(tmp_path))
+
+
+@pytest.mark.parametrize("field, value", [("vocab_size", 10**9), ("latent_dim", 10**8)])
+def test_a_config_that_does_not_fit_its_weights_is_refused_before_it_is_built(genuine, tmp_path, field, value):
+    """A few digits of config.json would make the loader allocate hundreds of GB (here 256 GB and
+    100 GB in float32) before the strict load finds the mismatch: refused on the meta device."""
+    checkpoint = edited(genuine, tmp_path, "config.json", lambda v: v.update({field: value}))
+    with pytest.raises(ValueError, match="the config does not belong to these weights"):
+        CRPolicy.from_pretrained(checkpoint)
