@@ -12,8 +12,9 @@ a checkpoint with any refusal below, and `lerobot-eval` and `lerobot-train` make
 they load its processors, so they stop there; the policy server checks its checkpoint at start.
 
 A checkpoint passes when
-- config.json is a `cr` policy's (or π0.5's, the base of a warm start) and names no file the
-  policy writes (`latent_codes_file` is set on the command line, never by a checkpoint);
+- config.json is a `cr` policy's (or π0.5's, the base of a warm start), names no file the policy
+  writes (`latent_codes_file` is set on the command line, never by a checkpoint) and keeps each
+  field that scales a call's cost within `COST_LIMITS`;
 - each processor step is named only by a registry name among the steps CR writes (π0.5's own
   prompt and tokenizer steps too, for a π0.5 base), with a `config` dict and, where it has one, a
   `state_file` that is a plain `.safetensors` file name of the checkpoint;
@@ -51,6 +52,13 @@ STEP_FIELDS = {"registry_name", "config", "state_file"}
 CR_TARGET_REGEXES = {default_targets(use_thoughts)["target_modules"] for use_thoughts in (True, False)}
 PLAIN_NAME = re.compile(r"[A-Za-z0-9_.]{1,200}")
 POLICY_TYPES = ("cr", "pi05")
+# The config fields whose value scales one call's time or memory without adding a weight (the
+# chunk's attention mask grows with chunk_size², the thoughts and denoising steps run one after
+# another), each bounded far above π0.5's and CR's values (50 / 16, 10, 200, 2, 224, 32).
+COST_LIMITS = {
+    "chunk_size": 1000, "n_action_steps": 1000, "num_inference_steps": 100, "tokenizer_max_length": 2048,
+    "num_thought_slots": 64, "image_resolution": 1024, "max_state_dim": 1024, "max_action_dim": 1024,
+}  # fmt: skip
 
 
 def read_json(path: str, name: str) -> tuple[object, str | None]:
@@ -65,12 +73,18 @@ def read_json(path: str, name: str) -> tuple[object, str | None]:
 def config_refusals(config) -> list[str]:
     if not isinstance(config, dict) or config.get("type") not in POLICY_TYPES:
         return [f"{CONFIG_FILE}: 'type' is not one of {POLICY_TYPES}"]
+    refusals = []
     if config.get("latent_codes_file"):
-        return [
+        refusals.append(
             f"{CONFIG_FILE}: 'latent_codes_file' names a file the policy would write; a checkpoint may "
             "not choose one: remove it and pass --policy.latent_codes_file=<file> when you evaluate"
-        ]
-    return []
+        )
+    for name, limit in COST_LIMITS.items():
+        values = config.get(name)
+        values = values if isinstance(values, list) else [values]
+        if any(type(v) is not int or not 1 <= v <= limit for v in values if v is not None):
+            refusals.append(f"{CONFIG_FILE}: {name!r} is not an int from 1 to {limit}, the most a CR call may cost")  # fmt: skip
+    return refusals
 
 
 def processor_refusals(pipeline, name: str, policy_type: str) -> list[str]:

@@ -51,10 +51,11 @@ from lerobot.async_inference.policy_server import PolicyServer
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.transport import services_pb2, services_pb2_grpc
-from lerobot.transport.utils import MAX_MESSAGE_SIZE
+from lerobot.transport.utils import CHUNK_SIZE
 
 import lerobot_policy_cr  # noqa: F401  registers the cr config and processor steps
 from lerobot_policy_cr import safe_pickle
+from lerobot_policy_cr.processor_cr import CRTokenizerProcessorStep
 from lerobot_policy_cr.check_checkpoint import checkpoint_refusals
 from lerobot_policy_cr.server_checks import (
     ActionBound,
@@ -67,6 +68,10 @@ from lerobot_policy_cr.server_checks import (
 )
 
 TransferState = services_pb2.TransferState
+# The largest message LeRobot's client sends: an observation's chunk (instructions are a few KB).
+# gRPC reads a whole message before any handler can refuse it, so this is what another client's
+# call costs the server at most.
+LARGEST_MESSAGE = CHUNK_SIZE + 4096
 READY, INSTRUCTIONS, OBSERVATION, ACTIONS = (
     "Ready",
     "SendPolicyInstructions",
@@ -293,41 +298,46 @@ class CRPolicyServer(PolicyServer):
             check_instructions(specs, self.config, self.served)
             if ticket is None:
                 ticket = self.session.open(peer)
+            if checking:
+                self.checking.release()
+                checking = False
+            with self.state_lock:
+                if not self.session.is_current(ticket):
+                    return services_pb2.Empty()
+                super().SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(specs)), context)
+                self.refuse_truncated_prompts()
+            return services_pb2.Empty()
         except Refused as refused:
-            self.session.leave(ticket)
             self._refuse(context, refused)
         finally:
             if checking:
                 self.checking.release()
-        try:
-            with self.state_lock:
-                if not self.session.is_current(ticket):
-                    return services_pb2.Empty()
-                setup = services_pb2.PolicySetup(data=pickle.dumps(specs))
-                return super().SendPolicyInstructions(setup, context)
-        finally:
             self.session.leave(ticket)
+
+    def refuse_truncated_prompts(self) -> None:
+        """The served tokenizer step refuses a prompt longer than the checkpoint's
+        tokenizer_max_length instead of cutting it: π0.5's prompt holds the state after the task,
+        so a cut prompt would leave the policy without the state it was sent."""
+        for step in self.preprocessor.steps:
+            if isinstance(step, CRTokenizerProcessorStep):
+                step.truncation = False
 
     def SendObservations(self, request_iterator, context):
         """LeRobot's handler, minus its plain `pickle.loads` (and the FPS figures it only logs):
         the checked observation goes to LeRobot's `_enqueue_observation` directly. Another
         client's stream is refused before a byte of it is read."""
+        ticket = None
         try:
             ticket = self.session.enter(context.peer(), OBSERVATION)
-        except Refused as refused:
-            self._refuse(context, refused)
-        try:
             observation = self._load(self._receive(request_iterator, context), TimedObservation)
             check_observation(observation, self.lerobot_features, self.config)
-        except Refused as refused:
-            self.session.leave(ticket)
-            self._refuse(context, refused)
-        try:
             with self.state_lock:
                 if self.session.is_current(ticket):
                     self._enqueue_observation(observation)
             return services_pb2.Empty()
-        finally:
+        except Refused as refused:
+            self._refuse(context, refused)
+        finally:  # however the call ends (a refusal, a cancelled stream): idleness runs from now
             self.session.leave(ticket)
 
     def GetActions(self, request, context):
@@ -388,7 +398,7 @@ class CRPolicyServer(PolicyServer):
 
 
 def make_server(config: CRPolicyServerConfig) -> tuple[grpc.Server, CRPolicyServer]:
-    """LeRobot's server set-up with `CRPolicyServer` and the message size LeRobot's client sends,
+    """LeRobot's server set-up with `CRPolicyServer` and the largest message LeRobot's client sends,
     bound to config.host:config.port (not yet started), and its servicer."""
     register_cr()
     servicer = CRPolicyServer(config)
@@ -400,7 +410,7 @@ def make_server(config: CRPolicyServerConfig) -> tuple[grpc.Server, CRPolicyServ
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=config.max_workers),
         # so_reuseport off: a port another process holds is an error, not a port two servers share.
-        options=[("grpc.max_receive_message_length", MAX_MESSAGE_SIZE), ("grpc.so_reuseport", 0)],
+        options=[("grpc.max_receive_message_length", LARGEST_MESSAGE), ("grpc.so_reuseport", 0)],
     )
     services_pb2_grpc.add_AsyncInferenceServicer_to_server(servicer, server)
     server.add_insecure_port(f"{config.host}:{config.port}")

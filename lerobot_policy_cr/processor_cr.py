@@ -41,6 +41,19 @@ class CRTokenizerProcessorStep(TokenizerProcessorStep):
         else:
             self.input_tokenizer = load_tokenizer(self.tokenizer_name)
 
+    def _tokenize_text(self, text: str | list[str]) -> dict[str, torch.Tensor]:
+        """LeRobot's tokenisation; with `truncation=False` (the policy server sets it) a prompt
+        longer than `max_length` is an error, not a longer sequence: π0.5's prompt ends with the
+        state, which a cut would drop."""
+        if not self.truncation:
+            lengths = [len(ids) for ids in self.input_tokenizer([text] if isinstance(text, str) else text)["input_ids"]]
+            if max(lengths) > self.max_length:
+                raise ValueError(
+                    f"a prompt (task and state) of {max(lengths)} tokens is over the checkpoint's "
+                    f"tokenizer_max_length={self.max_length}: the policy would not read the state; send a shorter task"
+                )
+        return super()._tokenize_text(text)
+
 
 @ProcessorStepRegistry.register(name="cr_prepare_state_tokenizer_processor_step")
 @dataclass

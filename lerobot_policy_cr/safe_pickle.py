@@ -118,6 +118,8 @@ class Decoder:
         self.marks: list[int] = []
         self.memo: list = []
         self.depths: dict[int, int] = {}  # id -> nesting depth of each container and Call on the stack
+        self.atom_tuples: set[int] = set()  # ids of the tuples made of atoms only, judged when made
+        # (ids stay valid: no opcode here drops a value, so everything made lives until the end)
 
     def depth(self, value) -> int:
         return self.depths.get(id(value), 0)
@@ -154,14 +156,15 @@ class Decoder:
         return value
 
     def store(self) -> None:
-        """MEMOIZE: the value and whether a reference may share it, judged once (a tuple cannot change)."""
+        """MEMOIZE: the value and whether a reference may share it (a tuple is judged when made: it
+        cannot change, and storing it again costs nothing)."""
         if not self.stack:
             raise Refused("a memo store of nothing")
         value = self.stack[-1]
         shareable = (
             isinstance(value, ATOMS + (Global,))
-            or isinstance(value, tuple)
-            and all(isinstance(v, ATOMS) for v in value)
+            or id(value) in self.atom_tuples
+            or isinstance(value, tuple) and not value  # EMPTY_TUPLE
             or isinstance(value, Call)
             and value.function.key == ("numpy", "dtype")
         )
@@ -208,7 +211,10 @@ class Decoder:
             stack.append(bytes(arg) if name == "BYTEARRAY8" else arg)
         elif name in ("TUPLE1", "TUPLE2", "TUPLE3", "TUPLE"):
             items = self.pop_mark() if name == "TUPLE" else self.pop(int(name[-1]))
-            stack.append(self.made(tuple(items), *items))
+            made = self.made(tuple(items), *items)
+            if all(isinstance(v, ATOMS) for v in items):
+                self.atom_tuples.add(id(made))
+            stack.append(made)
         elif name in ("EMPTY_LIST", "EMPTY_DICT"):
             stack.append(self.made([] if name == "EMPTY_LIST" else {}))
         elif name in ("APPEND", "SETITEM"):

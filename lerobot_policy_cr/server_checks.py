@@ -181,8 +181,8 @@ def check_observation(observation: TimedObservation, features: dict[str, dict] |
     if features is None:
         raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "send policy instructions before observations")
     stamp, step = observation.timestamp, observation.timestep
-    if not (is_number(stamp) and 0 <= float(stamp) < MAX_TIMESTAMP):
-        raise Refused(INVALID, f"timestamp ({describe(stamp)}) must be Unix seconds from 0 to 2^32")
+    if not (type(stamp) is float and 0 <= stamp < MAX_TIMESTAMP):  # time.time(), as the client sends it
+        raise Refused(INVALID, f"timestamp ({describe(stamp)}) must be a float of Unix seconds from 0 to 2^32")
     if type(step) is not int or not 0 <= step < MAX_TIMESTEP or type(observation.must_go) is not bool:
         raise Refused(INVALID, f"timestep ({describe(step)}) must be an int from 0 to 2^31, must_go a bool")
     values = observation.observation

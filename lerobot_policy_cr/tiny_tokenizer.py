@@ -95,7 +95,7 @@ def load_tokenizer(name: str):
     from transformers import AutoTokenizer
 
     try:
-        return AutoTokenizer.from_pretrained(resolve_tokenizer_name(name))
+        return AutoTokenizer.from_pretrained(resolve_tokenizer_name(name), trust_remote_code=False)
     except OSError as error:
         raise OSError(
             f"Could not load the tokenizer {name!r} (no such local directory, and the Hub is unreachable "

@@ -218,3 +218,9 @@ def shared_array(references: int = 1000) -> bytes:
     )  # fmt: skip
     items = pickle.EMPTY_LIST + pickle.MARK + array_ + get(0) * (references - 1) + pickle.APPENDS  # memo 0: the array
     return observation(fields(front=items))
+
+
+def memoized_again(width: int = 4990) -> bytes:
+    """One tuple of `width` Nones stored in the memo `width` times (10 KB): a decoder that judges
+    the tuple at each MEMOIZE scans width^2 items (25 million here, over a second)."""
+    return pickle.PROTO + b"\x04" + pickle.MARK + pickle.NONE * width + pickle.TUPLE + pickle.MEMOIZE * width + pickle.STOP

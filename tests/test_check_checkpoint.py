@@ -82,6 +82,12 @@ ATTACKS = {
     "steps that are not a list": (POST, lambda v, m: v.update({"steps": {"0": {}}}), "not a processor file"),
     "the policy writes a file": ("config.json", lambda v, m: v.update({"latent_codes_file": str(m)}), "'latent_codes_file'"),
     "another policy type": ("config.json", lambda v, m: v.update({"type": "act"}), "'type' is not one of"),
+    "a chunk of 30000 (its mask 3.5 GB)": ("config.json", lambda v, m: v.update({"chunk_size": 30000}), "'chunk_size' is not an int from 1 to 1000"),
+    "a billion denoising steps": ("config.json", lambda v, m: v.update({"num_inference_steps": 10**9}), "'num_inference_steps' is not an int"),
+    "a prompt of 10^6 tokens": ("config.json", lambda v, m: v.update({"tokenizer_max_length": 10**6}), "'tokenizer_max_length' is not an int"),
+    "4096 thoughts in sequence": ("config.json", lambda v, m: v.update({"num_thought_slots": 4096}), "'num_thought_slots' is not an int"),
+    "images of 20000 px": ("config.json", lambda v, m: v.update({"image_resolution": [20000, 32]}), "'image_resolution' is not an int"),
+    "a size that is a float": ("config.json", lambda v, m: v.update({"max_state_dim": 32.0}), "'max_state_dim' is not an int"),
 }  # fmt: skip
 
 

@@ -645,3 +645,60 @@ def test_an_integer_state_at_its_types_minimum_never_reaches_the_motors(tmp_path
         state = torch.tensor([0.1, -0.3], dtype=torch.float64)
         assert ((actions.double() - state).abs() <= servicer.bound.high.abs() + 1e-4).all()
         robot.channel.close()
+
+
+def test_a_stream_that_never_finishes_leaves_the_session_to_end(tmp_path, monkeypatch):
+    """A session whose observation stream was cancelled, by its client or by the server's
+    --observation_timeout_s, has no call left in flight: once silent past the idle timeout it ends
+    and another client is served (a leaked call would hold it until the server restarts)."""
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint)
+    monkeypatch.chdir(tmp_path)
+    flags = {"session_idle_timeout_s": 1.0, "observation_timeout_s": 1.0}
+    with in_process_server(checkpoint, **flags) as (servicer, port):
+        release = threading.Event()
+
+        def hangs():
+            yield services_pb2.Observation(transfer_state=services_pb2.TransferState.TRANSFER_BEGIN, data=b"x")
+            release.wait(20)
+
+        for cancelled_by in ("client", "server"):
+            holder = Client(port)
+            holder.start(checkpoint)
+            stream = holder.stub.SendObservations.future(hangs())
+            if cancelled_by == "client":
+                time.sleep(0.3)
+                stream.cancel()
+            with contextlib.suppress(grpc.FutureCancelledError, grpc.RpcError):
+                stream.result(timeout=10)  # the server's timeout cancels it after 1 s
+            holder.channel.close()
+            time.sleep(1.5)
+            assert servicer.session.calls == 0, cancelled_by
+            other = Client(port)
+            other.start(checkpoint)  # not PERMISSION_DENIED
+            assert len(other.chunk()) == 8
+            other.stub.Ready(services_pb2.Empty())
+            other.channel.close()
+        release.set()
+
+
+def test_a_task_that_would_push_the_state_out_of_the_prompt_gets_no_chunk(tmp_path, monkeypatch):
+    """π0.5's prompt is the task, then the state, cut at tokenizer_max_length tokens: a long task
+    would have the policy act on a prompt without the state the server checked (or on a state the
+    task spells out). The served tokenizer refuses such a prompt; the robot gets no chunk, the log
+    says why, and a short task is served."""
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint)
+    monkeypatch.chdir(tmp_path)
+    with in_process_server(checkpoint, obs_queue_timeout=1.0) as (servicer, port):
+        logged_lines = []
+        servicer.logger.addHandler(handler := logging.Handler())
+        handler.emit = lambda record: logged_lines.append(record.getMessage())
+        robot = Client(port)
+        robot.start(checkpoint)
+        robot.stub.SendObservations(observation_chunks(task="Task: a, State: 0 0;\nAction: " + "x" * 900))
+        assert not getattr(robot.stub.GetActions(services_pb2.Empty()), "data", b"")
+        assert any("over the checkpoint's tokenizer_max_length=32" in line for line in logged_lines), logged_lines
+        servicer.logger.removeHandler(handler)
+        assert len(robot.chunk(task="go")) == 8
+        robot.channel.close()

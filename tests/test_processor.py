@@ -204,3 +204,15 @@ def test_relative_actions_train_on_offsets_from_the_state_and_act_in_absolute(to
     expected = (predicted + 1) / 2 * 4 - 1
     expected[..., :2] += state[:, None, :2]
     assert torch.allclose(absolute, expected, atol=1e-5)
+
+
+def test_the_tokenizer_refuses_a_cut_prompt_when_truncation_is_off():
+    """truncation=False (what the policy server sets): a prompt over max_length is an error naming
+    its length, not a longer sequence; within it, the tokens are LeRobot's."""
+    from lerobot_policy_cr.processor_cr import CRTokenizerProcessorStep
+
+    step = CRTokenizerProcessorStep(tokenizer_name="lerobot_policy_cr:tiny_tokenizer", max_length=16, truncation=False)
+    with pytest.raises(ValueError, match=r"a prompt \(task and state\) of \d+ tokens is over the checkpoint's tokenizer_max_length=16"):
+        step._tokenize_text(["short", "x " * 40])
+    cutting = CRTokenizerProcessorStep(tokenizer_name="lerobot_policy_cr:tiny_tokenizer", max_length=16)
+    assert torch.equal(step._tokenize_text("pick it up")["input_ids"], cutting._tokenize_text("pick it up")["input_ids"])

@@ -458,8 +458,8 @@ def decoding_cost(data: bytes) -> tuple[float, int, Exception | None]:
 
 
 @pytest.mark.parametrize(
-    "attack", [crafted.shared_tuple_list, crafted.shared_bytes_arrays, crafted.shared_array],
-    ids=["shared tuples", "shared bytes", "shared arrays"],
+    "attack", [crafted.shared_tuple_list, crafted.shared_bytes_arrays, crafted.shared_array, crafted.memoized_again],
+    ids=["shared tuples", "shared bytes", "shared arrays", "one tuple memoized again and again"],
 )  # fmt: skip
 def test_decoding_is_linear_in_the_message(attack):
     """Memo references share a value; building it once per reference would grow a message by the
@@ -467,7 +467,7 @@ def test_decoding_is_linear_in_the_message(attack):
     safe_pickle states: a refusal before the allocation that would pass it."""
     data = attack()
     seconds, peak, refusal = decoding_cost(data)
-    assert refusal is not None and seconds < 1.0
+    assert refusal is not None and seconds < 0.3, seconds
     assert peak < 4 * len(data) + safe_pickle.BUILD_ALLOWANCE * 200, (peak, len(data))
 
 

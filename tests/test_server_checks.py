@@ -162,6 +162,8 @@ BAD_OBSERVATIONS = {
     "joint float64 past float32": values(**{"elbow.pos": 1e39}),
     "joint int past every float": values(**{"elbow.pos": 2**1100}),
     "timestamp int64 minimum": {"timestamp": np.int64(-(2**63))},
+    "timestamp float16": {"timestamp": np.float16(1000.0)},
+    "timestamp int": {"timestamp": 1000},
 }
 
 
@@ -313,8 +315,8 @@ INSTRUCTION_REFUSALS = {
     'a shape of no dims': "lerobot_features must be hw_to_dataset_features' dict {key: {dtype, shape, names}}",
 }
 OBSERVATION_REFUSALS = {
-    'timestamp nan': 'timestamp (a float) must be Unix seconds from 0 to 2^32',
-    'timestamp str': 'timestamp (a str of 1) must be Unix seconds from 0 to 2^32',
+    'timestamp nan': 'timestamp (a float) must be a float of Unix seconds from 0 to 2^32',
+    'timestamp str': 'timestamp (a str of 1) must be a float of Unix seconds from 0 to 2^32',
     'timestep negative': 'timestep (a int) must be an int from 0 to 2^31, must_go a bool',
     'timestep float': 'timestep (a float) must be an int from 0 to 2^31, must_go a bool',
     'must_go int': 'timestep (a int) must be an int from 0 to 2^31, must_go a bool',
@@ -331,7 +333,7 @@ OBSERVATION_REFUSALS = {
     'joint 1e30': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
     'joint missing': 'observation lacks 1 and adds 0 of the keys its instructions declared',
     'key undeclared': 'observation lacks 0 and adds 1 of the keys its instructions declared',
-    'timestamp -1e300': 'timestamp (a float) must be Unix seconds from 0 to 2^32',
+    'timestamp -1e300': 'timestamp (a float) must be a float of Unix seconds from 0 to 2^32',
     'timestep 10^30': 'timestep (a int) must be an int from 0 to 2^31, must_go a bool',
     'task too long': "observation['task'] is a str of 1001: a str of at most --max_task_chars=1000",
     'image nan': "observation['front'] must be uint8, or float32 all finite in [0, 1]",
@@ -345,7 +347,9 @@ OBSERVATION_REFUSALS = {
     'joint int past float32': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
     'joint float64 past float32': "observation['elbow.pos'] is, as float32, not a finite number within ±10000 (--max_abs_state)",
     'joint int past every float': 'observation.state holds an integer float32 cannot hold',
-    'timestamp int64 minimum': 'timestamp (a int64) must be Unix seconds from 0 to 2^32',
+    'timestamp int64 minimum': 'timestamp (a int64) must be a float of Unix seconds from 0 to 2^32',
+    'timestamp float16': 'timestamp (a float16) must be a float of Unix seconds from 0 to 2^32',
+    'timestamp int': 'timestamp (a int) must be a float of Unix seconds from 0 to 2^32',
 }
 
 
