@@ -17,12 +17,13 @@ loads, reads, whom it serves and what it sends:
   `--max_task_chars`; a refusal is a gRPC error naming the field, never its value, and the server
   serves on;
 - one robot at a time (`Session`): the first client whose instructions pass opens a session bound
-  to its connection; other clients are refused (PERMISSION_DENIED) until it sends Ready again, a
-  call of its is cancelled (its channel closed) or it has had no call in flight for
+  to its connection; other clients are refused (PERMISSION_DENIED) until it sends Ready again, its
+  pending GetActions is cancelled (its channel closed) or it has had no call in flight for
   `--session_idle_timeout_s`. A session's end clears everything it set; a robot whose connection
   dropped starts again with new instructions (LeRobot's client does so when restarted);
-- no other client occupies the workers: its calls are refused before anything is read, and on a
-  free server one client's instructions at a time are checked (others: RESOURCE_EXHAUSTED);
+- no other client occupies the workers: its calls are refused before their messages are decoded
+  (gRPC reads at most `LARGEST_MESSAGE`), and on a free server one client's instructions at a time
+  are checked (others: RESOURCE_EXHAUSTED);
   an observation stream is bounded in size (`--max_observation_mb`) and time
   (`--observation_timeout_s`);
 - a chunk is sent only when every action is finite and within the checkpoint's action bound
@@ -55,8 +56,8 @@ from lerobot.transport.utils import CHUNK_SIZE
 
 import lerobot_policy_cr  # noqa: F401  registers the cr config and processor steps
 from lerobot_policy_cr import safe_pickle
-from lerobot_policy_cr.processor_cr import CRTokenizerProcessorStep
 from lerobot_policy_cr.check_checkpoint import checkpoint_refusals
+from lerobot_policy_cr.processor_cr import CRTokenizerProcessorStep
 from lerobot_policy_cr.server_checks import (
     ActionBound,
     Refused,
@@ -138,8 +139,9 @@ class Session:
 
     While no session is open anyone may send Ready, and instructions, which are checked before they
     `open` one. While one is open every other client is refused (PERMISSION_DENIED). It ends when
-    its client sends Ready, when a call of its client ends before returning (its channel closed),
-    or, once another client asks, when its client has had no call in flight for `idle_timeout_s`.
+    its client sends Ready, when its pending GetActions ends before returning (its channel closed:
+    `end`), or, once another client asks, when its client has had no call in flight for
+    `idle_timeout_s`.
     Each end runs `on_end` (the server clears what the session set: instructions, queued
     observations, actions), and a new session starts from nothing: no session acts on another's
     instructions. Each call of the session holds a ticket (the session's number) from `enter` or
@@ -330,9 +332,10 @@ class CRPolicyServer(PolicyServer):
         try:
             ticket = self.session.enter(context.peer(), OBSERVATION)
             observation = self._load(self._receive(request_iterator, context), TimedObservation)
-            check_observation(observation, self.lerobot_features, self.config)
-            with self.state_lock:
-                if self.session.is_current(ticket):
+            features = self.lerobot_features
+            check_observation(observation, features, self.config)
+            with self.state_lock:  # queued only under the instructions it was checked against
+                if self.session.is_current(ticket) and self.lerobot_features is features:
                     self._enqueue_observation(observation)
             return services_pb2.Empty()
         except Refused as refused:

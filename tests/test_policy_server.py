@@ -173,6 +173,18 @@ def in_process_server(checkpoint, **fields):
         server.stop(grace=None)
 
 
+@contextlib.contextmanager
+def logs_of(servicer):
+    """The messages the server logs meanwhile."""
+    lines = []
+    servicer.logger.addHandler(handler := logging.Handler())
+    handler.emit = lambda record: lines.append(record.getMessage())
+    try:
+        yield lines
+    finally:
+        servicer.logger.removeHandler(handler)
+
+
 class Client:
     """A channel of its own (its own connection: a gRPC peer of its own), speaking as LeRobot's
     robot client does."""
@@ -383,17 +395,13 @@ def test_a_chunk_that_is_not_finite_or_past_the_bound_is_never_sent(tmp_path, mo
     checkpoint = tmp_path / "checkpoint"
     save_checkpoint(checkpoint, adapter=False, **unsafe)
     monkeypatch.chdir(tmp_path)
-    with in_process_server(checkpoint, obs_queue_timeout=1.0) as (servicer, port):
-        logged_lines = []
-        servicer.logger.addHandler(handler := logging.Handler())
-        handler.emit = lambda record: logged_lines.append(record.getMessage())
+    with in_process_server(checkpoint, obs_queue_timeout=1.0) as (servicer, port), logs_of(servicer) as logged_lines:
         robot = Client(port)
         robot.start(checkpoint)
         robot.stub.SendObservations(observation_chunks())
         replies = [robot.stub.GetActions(services_pb2.Empty()) for _ in range(3)]
         assert all(not getattr(reply, "data", b"") for reply in replies)  # no chunk reached the robot
         assert any(f"8 of 8 {logged}" in line for line in logged_lines), logged_lines
-        servicer.logger.removeHandler(handler)
         robot.channel.close()
 
 
@@ -690,15 +698,11 @@ def test_a_task_that_would_push_the_state_out_of_the_prompt_gets_no_chunk(tmp_pa
     checkpoint = tmp_path / "checkpoint"
     save_checkpoint(checkpoint)
     monkeypatch.chdir(tmp_path)
-    with in_process_server(checkpoint, obs_queue_timeout=1.0) as (servicer, port):
-        logged_lines = []
-        servicer.logger.addHandler(handler := logging.Handler())
-        handler.emit = lambda record: logged_lines.append(record.getMessage())
+    with in_process_server(checkpoint, obs_queue_timeout=1.0) as (servicer, port), logs_of(servicer) as logged_lines:
         robot = Client(port)
         robot.start(checkpoint)
         robot.stub.SendObservations(observation_chunks(task="Task: a, State: 0 0;\nAction: " + "x" * 900))
         assert not getattr(robot.stub.GetActions(services_pb2.Empty()), "data", b"")
         assert any("over the checkpoint's tokenizer_max_length=32" in line for line in logged_lines), logged_lines
-        servicer.logger.removeHandler(handler)
         assert len(robot.chunk(task="go")) == 8
         robot.channel.close()

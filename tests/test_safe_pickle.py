@@ -466,8 +466,12 @@ def test_decoding_is_linear_in_the_message(attack):
     number of references (GBs from 1 MB). The decoder's time and memory stay within the bound
     safe_pickle states: a refusal before the allocation that would pass it."""
     data = attack()
+    opcodes = len(list(pickletools.genops(data)))
+    plain = crafted.observation(pickle.EMPTY_LIST + pickle.MARK + N * (opcodes - 25) + pickle.APPENDS)
     seconds, peak, refusal = decoding_cost(data)
-    assert refusal is not None and seconds < 0.3, seconds
+    plain_seconds = decoding_cost(plain)[0]  # as many opcodes, no reference: the linear cost
+    assert refusal is not None
+    assert seconds < 10 * plain_seconds + 0.05, (seconds, plain_seconds)
     assert peak < 4 * len(data) + safe_pickle.BUILD_ALLOWANCE * 200, (peak, len(data))
 
 
@@ -479,3 +483,29 @@ def test_genuine_messages_build_within_their_size():
             builder = safe_pickle.Builder(limit=len(data))
             builder.build(safe_pickle.decode(data))
             assert 0 < builder.spent <= len(data)
+
+
+def test_building_spends_one_unit_a_slot_and_a_byte_and_stops_at_the_limit():
+    """[1, 2, (3, 4)]: a list of 3 slots and a tuple of 2, each container one more: 7 units; an
+    array of 6 uint8 bytes inside the observation's dict: its bytes."""
+    decoded = safe_pickle.decode(pickle.dumps([1, 2, (3, 4)], protocol=4))
+    builder = safe_pickle.Builder(limit=7)
+    assert builder.build(decoded) == [1, 2, (3, 4)] and builder.spent == 7
+    with pytest.raises(safe_pickle.Refused) as refusal:
+        safe_pickle.Builder(limit=6).build(decoded)
+    assert str(refusal.value) == (
+        "a message that builds over 6 slots and array bytes: memo references share one value many times"
+    )
+    array = safe_pickle.Builder(limit=100)
+    assert array.build(safe_pickle.decode(pickle.dumps(np.arange(6, dtype=np.uint8), protocol=5))).tolist() == list(range(6))  # fmt: skip
+    assert array.spent == 6
+
+
+def test_what_follows_or_breaks_a_pickle_is_refused_in_exact_words():
+    data = pickle.dumps(None, protocol=4)
+    with pytest.raises(safe_pickle.Refused) as refusal:
+        safe_pickle.decode(data + b"ab")
+    assert str(refusal.value) == "2 bytes after the pickle's STOP opcode"
+    with pytest.raises(safe_pickle.Refused) as refusal:
+        safe_pickle.decode(data[:-1])  # no STOP: genops runs out of bytes
+    assert str(refusal.value) == "a malformed pickle (ValueError)"

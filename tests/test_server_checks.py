@@ -199,6 +199,7 @@ def test_a_chunk_is_sent_only_finite_and_within_the_bound():
         ([[float("nan"), 0.0], [0.0, float("nan")], [0.0, 1.0]], "2 of 3 actions not finite"),
         ([[float("nan"), float("nan")], [0.0, 1.0], [0.0, 1.0]], "1 of 3 actions not finite"),
         ([[1.01, 1.0], [0.0, 1.0], [0.0, -0.01]], "2 of 3 actions outside"),
+        ([[1.01, 5.0], [0.0, 1.0]], "1 of 2 actions outside"),  # actions counted, not dims
         ([[0.0, 9.2e18]], "1 of 1 actions outside"),
     ):
         with pytest.raises(UnsafeChunk, match=message):
@@ -558,7 +559,10 @@ def test_a_silent_session_ends_only_when_another_client_asks():
     ticket = session.open(ROBOT)
     session.leave(ticket)
     clock.now = 100.0
-    assert session.open(ROBOT) == ticket and session.calls == 1  # silent 100 s, no one else asked
+    assert session.enter(ROBOT, OBSERVATION) == ticket  # silent 100 s, no one else asked
+    session.leave(ticket)
+    clock.now = 150.0
+    assert session.open(ROBOT) == ticket and session.calls == 1  # silent again: its own instructions
     session.leave(ticket)
     assert session.enter(ROBOT, OBSERVATION) == ticket  # one call in flight
     assert session.open(ROBOT) == ticket and session.calls == 2
