@@ -60,7 +60,7 @@ from lerobot_policy_cr.check_checkpoint import checkpoint_refusals
 from lerobot_policy_cr.processor_cr import CRTokenizerProcessorStep
 from lerobot_policy_cr.server_checks import (
     ActionBound,
-    Refused,
+    RefusedCall,
     UnsafeChunk,
     check_chunk,
     check_instructions,
@@ -164,13 +164,13 @@ class Session:
                 self.calls += 1
                 return self.number
             if self.peer is not None:
-                raise Refused(
+                raise RefusedCall(
                     grpc.StatusCode.PERMISSION_DENIED,
                     "this server is serving another client's session; it ends when that client sends "
                     f"Ready, closes its channel or is silent for --session_idle_timeout_s={self.idle_timeout_s:g}",
                 )
             if request not in (READY, INSTRUCTIONS):
-                raise Refused(grpc.StatusCode.FAILED_PRECONDITION, "send policy instructions first: no session is open")  # fmt: skip
+                raise RefusedCall(grpc.StatusCode.FAILED_PRECONDITION, "send policy instructions first: no session is open")  # fmt: skip
             return None
 
     def open(self, peer: str) -> int:
@@ -178,7 +178,7 @@ class Session:
         with self.lock:
             self._end_if_idle(peer)
             if self.peer is not None and self.peer != peer:
-                raise Refused(grpc.StatusCode.PERMISSION_DENIED, "another client opened a session first")
+                raise RefusedCall(grpc.StatusCode.PERMISSION_DENIED, "another client opened a session first")
             if self.peer is None:
                 self.peer, self.number, self.calls = peer, self.number + 1, 0
             self.calls += 1
@@ -267,7 +267,7 @@ class CRPolicyServer(PolicyServer):
             with self._predicted_timesteps_lock:
                 self._predicted_timesteps = set()
 
-    def _refuse(self, context, refused: Refused):
+    def _refuse(self, context, refused: RefusedCall):
         self.refusal_log(f"Refused {context.peer()}: {refused.message}")
         context.abort(refused.code, refused.message)
 
@@ -275,12 +275,12 @@ class CRPolicyServer(PolicyServer):
         try:
             return safe_pickle.loads(data, expected)
         except safe_pickle.Refused as error:
-            raise Refused(grpc.StatusCode.INVALID_ARGUMENT, str(error)) from None
+            raise RefusedCall(grpc.StatusCode.INVALID_ARGUMENT, str(error)) from None
 
     def Ready(self, request, context):
         try:
             ticket = self.session.enter(context.peer(), READY)
-        except Refused as refused:
+        except RefusedCall as refused:
             self._refuse(context, refused)
         if ticket is not None:
             self.session.end(ticket)  # the session's client starts again: its session ends whole
@@ -295,7 +295,7 @@ class CRPolicyServer(PolicyServer):
         try:
             ticket = self.session.enter(peer, INSTRUCTIONS)
             if ticket is None and not (checking := self.checking.acquire(blocking=False)):
-                raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, "the server is checking another client's instructions: try again")  # fmt: skip
+                raise RefusedCall(grpc.StatusCode.RESOURCE_EXHAUSTED, "the server is checking another client's instructions: try again")  # fmt: skip
             specs = self._load(request.data, RemotePolicyConfig)
             check_instructions(specs, self.config, self.served)
             if ticket is None:
@@ -309,7 +309,7 @@ class CRPolicyServer(PolicyServer):
                 super().SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(specs)), context)
                 self.refuse_truncated_prompts()
             return services_pb2.Empty()
-        except Refused as refused:
+        except RefusedCall as refused:
             self._refuse(context, refused)
         finally:
             if checking:
@@ -338,7 +338,7 @@ class CRPolicyServer(PolicyServer):
                 if self.session.is_current(ticket) and self.lerobot_features is features:
                     self._enqueue_observation(observation)
             return services_pb2.Empty()
-        except Refused as refused:
+        except RefusedCall as refused:
             self._refuse(context, refused)
         finally:  # however the call ends (a refusal, a cancelled stream): idleness runs from now
             self.session.leave(ticket)
@@ -348,7 +348,7 @@ class CRPolicyServer(PolicyServer):
         client closed its channel) ends the session."""
         try:
             ticket = self.session.enter(context.peer(), ACTIONS)
-        except Refused as refused:
+        except RefusedCall as refused:
             self._refuse(context, refused)
         returned = threading.Event()
         context.add_callback(lambda: returned.is_set() or self.session.end(ticket))
@@ -384,7 +384,7 @@ class CRPolicyServer(PolicyServer):
                     buffer.clear()
                 buffer += message.data
                 if len(buffer) > limit:
-                    raise Refused(
+                    raise RefusedCall(
                         grpc.StatusCode.RESOURCE_EXHAUSTED,
                         f"observation over {self.config.max_observation_mb} MB (the server's --max_observation_mb)",
                     )
@@ -392,7 +392,7 @@ class CRPolicyServer(PolicyServer):
                     return bytes(buffer)
         finally:
             timer.cancel()
-        raise Refused(
+        raise RefusedCall(
             grpc.StatusCode.DEADLINE_EXCEEDED
             if not context.is_active()
             else grpc.StatusCode.INVALID_ARGUMENT,

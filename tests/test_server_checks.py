@@ -22,7 +22,7 @@ from lerobot_policy_cr.policy_server import (
 )
 from lerobot_policy_cr.server_checks import (
     ActionBound,
-    Refused,
+    RefusedCall,
     UnsafeChunk,
     check_chunk,
     check_instructions,
@@ -101,7 +101,7 @@ BAD_INSTRUCTIONS = {
 @pytest.mark.parametrize("case", BAD_INSTRUCTIONS, ids=list(BAD_INSTRUCTIONS))
 def test_instructions_the_server_does_not_serve_are_refused(case):
     overrides, code = BAD_INSTRUCTIONS[case]
-    with pytest.raises(Refused) as refusal:
+    with pytest.raises(RefusedCall) as refusal:
         check_instructions(instructions(**overrides), SERVER, SERVED)
     assert refusal.value.code == code
 
@@ -116,7 +116,7 @@ def observation(**overrides) -> TimedObservation:
 def test_a_genuine_observation_passes_and_none_before_instructions():
     check_observation(observation(), FEATURES, SERVER)
     check_observation(observation(**values(front=np.full((48, 64, 3), 0.5, np.float32))), FEATURES, SERVER)
-    with pytest.raises(Refused) as refusal:
+    with pytest.raises(RefusedCall) as refusal:
         check_observation(observation(), None, SERVER)
     assert refusal.value.code == grpc.StatusCode.FAILED_PRECONDITION
 
@@ -169,7 +169,7 @@ BAD_OBSERVATIONS = {
 
 @pytest.mark.parametrize("case", BAD_OBSERVATIONS, ids=list(BAD_OBSERVATIONS))
 def test_observations_the_handlers_cannot_read_are_refused(case):
-    with pytest.raises(Refused) as refusal:
+    with pytest.raises(RefusedCall) as refusal:
         check_observation(observation(**BAD_OBSERVATIONS[case]), FEATURES, SERVER)
     assert refusal.value.code == INVALID
     assert "nan" not in refusal.value.message and "1e+30" not in refusal.value.message  # never the value
@@ -356,15 +356,15 @@ OBSERVATION_REFUSALS = {
 
 def test_each_refusal_says_what_failed_and_the_fix_in_exact_words():
     for case, (overrides, _) in BAD_INSTRUCTIONS.items():
-        with pytest.raises(Refused) as refusal:
+        with pytest.raises(RefusedCall) as refusal:
             check_instructions(instructions(**overrides), SERVER, SERVED)
         assert refusal.value.message == INSTRUCTION_REFUSALS[case], case
         assert str(refusal.value) == refusal.value.message
     for case, overrides in BAD_OBSERVATIONS.items():
-        with pytest.raises(Refused) as refusal:
+        with pytest.raises(RefusedCall) as refusal:
             check_observation(observation(**overrides), FEATURES, SERVER)
         assert refusal.value.message == OBSERVATION_REFUSALS[case], case
-    with pytest.raises(Refused) as refusal:
+    with pytest.raises(RefusedCall) as refusal:
         check_observation(observation(), None, SERVER)
     assert refusal.value.message == "send policy instructions before observations"
 
@@ -377,7 +377,7 @@ def test_the_edges_of_each_range_pass():
     for fields in ({"timestamp": 0.0}, {"timestamp": 2.0**32 - 1}, {"timestep": 0}, {"timestep": 2**31 - 1}):
         check_observation(observation(**fields), FEATURES, SERVER)
     for fields in ({"timestamp": 2.0**32}, {"timestep": 2**31}):
-        with pytest.raises(Refused):
+        with pytest.raises(RefusedCall):
             check_observation(observation(**fields), FEATURES, SERVER)
     check_observation(observation(**values(task="x" * SERVER.max_task_chars)), FEATURES, SERVER)
     without_task = {k: v for k, v in observation().observation.items() if k != "task"}
@@ -387,7 +387,7 @@ def test_the_edges_of_each_range_pass():
     check_observation(observation(**values(front=edges)), FEATURES, SERVER)
     for value in (1e4, -1e4):
         check_observation(observation(**values(**{"elbow.pos": value})), FEATURES, SERVER)
-    with pytest.raises(Refused):
+    with pytest.raises(RefusedCall):
         check_observation(observation(**values(**{"elbow.pos": 10_001.0})), FEATURES, SERVER)
 
 
@@ -396,7 +396,7 @@ def test_a_value_past_float32_is_refused_quietly():
     """Past float32's range the conversion gives inf (no overflow warning in the server's log);
     past every float it raises, and that is refused too."""
     for value in (1e39, 2**200, 2**1100):
-        with pytest.raises(Refused) as refusal:
+        with pytest.raises(RefusedCall) as refusal:
             check_observation(observation(**values(**{"elbow.pos": value})), FEATURES, SERVER)
         assert refusal.value.code == INVALID
     assert refusal.value.message == "observation.state holds an integer float32 cannot hold"
@@ -428,12 +428,12 @@ def test_a_rename_map_that_is_not_str_to_str_is_refused():
     check_rename_map({})
     long_dtype = "x" * 40
     for key, shape in ((STATE, (2,)), ("observation.images.front", (48, 64, 3))):
-        with pytest.raises(Refused) as refusal:
+        with pytest.raises(RefusedCall) as refusal:
             features = FEATURES | {key: FEATURES[key] | {"dtype": long_dtype}}
             check_instructions(instructions(lerobot_features=features), SERVER, SERVED)
         assert repr("x" * 16) in refusal.value.message and repr("x" * 17) not in refusal.value.message
     for bad in ({1: "a"}, {"a": 1}, [("a", "a")], None):
-        with pytest.raises(Refused) as refusal:
+        with pytest.raises(RefusedCall) as refusal:
             check_rename_map(bad)
         assert refusal.value.message == "rename_map must map str to str"
 
@@ -464,7 +464,7 @@ ROBOT, OTHER, ROBOT_AGAIN = "ipv4:10.0.0.7:5000", "ipv4:10.0.0.9:6000", "ipv4:10
 
 
 def refused(session, peer, request) -> grpc.StatusCode:
-    with pytest.raises(Refused) as refusal:
+    with pytest.raises(RefusedCall) as refusal:
         session.enter(peer, request)
     return refusal.value.code
 
@@ -489,7 +489,7 @@ def test_one_session_at_a_time_until_ready_idle_or_a_closed_channel():
     for request in (READY, INSTRUCTIONS, OBSERVATION, ACTIONS):  # a second client: refused, nothing changed
         assert refused(session, OTHER, request) == DENIED
         assert refused(session, ROBOT_AGAIN, request) == DENIED  # another connection of the same host
-    with pytest.raises(Refused) as refusal:
+    with pytest.raises(RefusedCall) as refusal:
         session.open(OTHER)
     assert refusal.value.code == DENIED and session.peer == ROBOT
     clock.now = 9.0
@@ -571,7 +571,7 @@ def test_a_silent_session_ends_only_when_another_client_asks():
     assert refused(session, OTHER, ACTIONS) == DENIED  # a call still in flight
     session.leave(ticket)
     clock.now = 205.0
-    with pytest.raises(Refused) as refusal:
+    with pytest.raises(RefusedCall) as refusal:
         session.open(OTHER)  # quiet for 5 s only
     assert refusal.value.message == "another client opened a session first"
     clock.now = 210.5
@@ -580,11 +580,11 @@ def test_a_silent_session_ends_only_when_another_client_asks():
 
 def test_the_session_refusals_name_what_ends_a_session():
     session = Session(idle_timeout_s=2.5)
-    with pytest.raises(Refused) as refusal:
+    with pytest.raises(RefusedCall) as refusal:
         session.enter(OTHER, ACTIONS)
     assert refusal.value.message == "send policy instructions first: no session is open"
     session.open(ROBOT)
-    with pytest.raises(Refused) as refusal:
+    with pytest.raises(RefusedCall) as refusal:
         session.enter(OTHER, READY)
     assert refusal.value.message == (
         "this server is serving another client's session; it ends when that client sends Ready, "
