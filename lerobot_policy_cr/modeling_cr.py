@@ -490,6 +490,17 @@ class CRPolicy(PI05Policy):
             weights["verify"] = self.config.verify_weight
         return weights
 
+    def flow_matching_targets(
+        self, batch: dict[str, Tensor], actions: Tensor, noise: Tensor, time: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """x_t (B, H, max_action_dim), u_t (B, H, action_dim: the dataset's dims) of
+        `flow_matching_target` for the padded actions, ε and t, and the valid steps (B, H):
+        those the batch does not mark `action_is_pad`."""
+        x_t, u_t = flow_matching_target(actions, noise, time)
+        u_t = u_t[..., : self.config.output_features[ACTION].shape[0]]
+        valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(u_t[..., 0], dtype=torch.bool)  # fmt: skip
+        return x_t, u_t, valid
+
     def compute_losses(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], Thoughts | None]:
         """Every term of the objective per sample, (B,) each (MMD, a batch term, is broadcast)."""
         images, img_masks = self._preprocess_images(batch)
@@ -497,14 +508,7 @@ class CRPolicy(PI05Policy):
         actions = self.prepare_action(batch)
         num_slots = self.active_thought_slots
         noise, time, prior = self._draw_training_noise(actions.shape[0], num_slots, actions.device)
-        x_t, u_t = flow_matching_target(actions, noise, time)
-        u_t = u_t[..., : self.config.output_features[ACTION].shape[0]]  # the dataset's action dims
-        valid = (
-            ~batch["action_is_pad"]
-            if "action_is_pad" in batch
-            else torch.ones_like(u_t[..., 0], dtype=torch.bool)
-        )
-
+        x_t, u_t, valid = self.flow_matching_targets(batch, actions, noise, time)
         velocity, thoughts, context = self._student_pass(
             images, img_masks, tokens, masks, x_t, time, num_slots
         )

@@ -20,7 +20,7 @@ import json
 import torch
 from torch import Tensor
 
-from .losses import flow_matching_target, masked_velocity_loss
+from .losses import masked_velocity_loss
 
 CODE_SOURCES = ("student", "shuffled", "zero")
 CONSUMERS = ("teacher", "student")
@@ -61,13 +61,7 @@ def flow_matching_inputs(policy, batch: dict[str, Tensor], seed: int):
         torch.default_generator.manual_seed(seed)
         noise = policy.model.sample_noise(actions.shape, "cpu").to(actions.device)
         time = policy.model.sample_time(actions.shape[0], "cpu").to(actions.device)
-    x_t, u_t = flow_matching_target(actions, noise, time)
-    u_t = u_t[..., : policy.config.output_features["action"].shape[0]]
-    valid = (
-        ~batch["action_is_pad"]
-        if "action_is_pad" in batch
-        else torch.ones_like(u_t[..., 0], dtype=torch.bool)
-    )
+    x_t, u_t, valid = policy.flow_matching_targets(batch, actions, noise, time)
     return (images, img_masks, tokens, masks), x_t, time, u_t, valid
 
 
