@@ -185,14 +185,9 @@ def report(name_or_path, hub_kwargs: dict | None = None) -> dict[str, list[str]]
     return results
 
 
-def checkpoint_refusals(name_or_path, hub_kwargs: dict | None = None) -> list[str]:
-    """Every refusal of `report`, one line each."""
-    return [line for refusals in report(name_or_path, hub_kwargs).values() for line in refusals]
-
-
 def refuse_unsafe(name_or_path, hub_kwargs: dict | None = None) -> None:
-    """Raise ValueError, naming each file and field, unless the checkpoint passes."""
-    if refusals := checkpoint_refusals(name_or_path, hub_kwargs):
+    """Raise ValueError, naming each file and field, unless the checkpoint passes `report`."""
+    if refusals := [line for lines in report(name_or_path, hub_kwargs).values() for line in lines]:
         raise ValueError(
             f"Refusing to load {name_or_path}: loading it would run or write what its files name "
             f"(python -m lerobot_policy_cr.check_checkpoint {name_or_path}):\n  " + "\n  ".join(refusals)

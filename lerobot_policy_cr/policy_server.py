@@ -56,7 +56,7 @@ from lerobot.transport.utils import CHUNK_SIZE
 
 import lerobot_policy_cr  # noqa: F401  registers the cr config and processor steps
 from lerobot_policy_cr import safe_pickle
-from lerobot_policy_cr.check_checkpoint import checkpoint_refusals
+from lerobot_policy_cr.check_checkpoint import refuse_unsafe
 from lerobot_policy_cr.processor_cr import CRTokenizerProcessorStep
 from lerobot_policy_cr.server_checks import (
     ActionBound,
@@ -242,9 +242,7 @@ class CRPolicyServer(PolicyServer):
 
     def __init__(self, config: CRPolicyServerConfig):
         super().__init__(config)
-        refusals = checkpoint_refusals(config.policy_path)
-        if refusals:
-            raise ValueError(f"--policy_path={config.policy_path} is not a checkpoint this server loads:\n" + "\n".join(refusals))  # fmt: skip
+        refuse_unsafe(config.policy_path)
         self.served = PreTrainedConfig.from_pretrained(config.policy_path)
         if self.served.type != "cr":
             raise ValueError(

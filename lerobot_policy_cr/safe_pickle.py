@@ -26,8 +26,8 @@ string, pickled at protocol 4 as Python 3.12 does and at 5 as 3.14 does; tests/t
 - at most `MAX_OPCODES` opcodes (the recorded messages: 130 to 370; a full decode at the limit
   takes about 10 ms) and nesting at most
   `MAX_DEPTH` deep (the recorded messages: 7);
-- a memo reference only to an atom, a `Global`, a dtype or a tuple of atoms (judged once, when
-  stored): real messages share interned strings, globals, dtypes and shape tuples, never a
+- a memo reference only to an atom, a `Global`, a dtype or a tuple of atoms (a tuple judged once,
+  when made): real messages share interned strings, globals, dtypes and shape tuples, never a
   container of containers, so no decoded value is a DAG that would grow when walked;
 - building spends at most `len(data) + BUILD_ALLOWANCE` units (`Builder`: a unit is one slot of a
   container made or one byte of an array made; real messages spend fewer than their length). A
@@ -326,7 +326,7 @@ def message_instance(call: Call, builder: Builder):
     return cls(**{key: builder.build(value) for key, value in state.items()})
 
 
-def dtype_of(call, builder: Builder | None = None) -> np.dtype:
+def dtype_of(call, builder: Builder | None = None) -> np.dtype:  # a dtype spends no units
     """numpy's pickle of a numeric dtype: dtype(code, False, True), BUILD (3, order, None, None,
     None, -1, -1, 0). Object, structured and other dtypes are refused."""
     if not (isinstance(call, Call) and call.function.key == ("numpy", "dtype")):
