@@ -73,14 +73,15 @@ def ema_values(ema) -> dict[str, torch.Tensor]:
 
 def teacher_moves(policy, before: dict[str, torch.Tensor]) -> dict:
     """After a step: how far the teacher moved, and its error against the EMA formula."""
-    after = ema_values(policy._ema)
+    ema = policy.teacher.ema
+    after = ema_values(ema)
     weight = 1.0 - policy.config.ema_decay
     moved = error = 0.0
-    for name, (_, student) in policy._ema.pairs.items():
+    for name, (_, student) in ema.pairs.items():
         expected = before[name].lerp(student.float(), weight)
         moved = max(moved, (after[name] - before[name]).abs().max().item())
         error = max(error, (after[name] - expected).abs().max().item())
-    dtypes = sorted({str(target.dtype) for target, _ in policy._ema.pairs.values()})
+    dtypes = sorted({str(target.dtype) for target, _ in ema.pairs.values()})
     return {
         "max_move": moved,
         "max_error": error,
@@ -101,7 +102,7 @@ def training_peak(model: str, size: str, recipe: str, batch: int, device: str) -
     runner, module, config = build(model, size, recipe, device)
     data, step = training_step(model, runner, config, batch)
     step()  # warm-up: AdamW state, CR's teacher
-    before = ema_values(module._ema) if model == "cr" and recipe == "full fine-tune" else None
+    before = ema_values(module.teacher.ema) if model == "cr" and recipe == "full fine-tune" else None
     if device == "cuda":
         _sync(device)
         torch.cuda.reset_peak_memory_stats()

@@ -176,8 +176,8 @@ def measure_inference(size: str, model: str, meta: bool) -> dict:
 def counted_step(runner, module, batch: dict, train) -> tuple[int, int]:
     """(start, peak) live bytes of one `train()`: what lives before it (weights, buffers, AdamW
     state, the EMA residuals, the batch) counts from the start."""
-    ema = getattr(module, "_ema", None)
-    residuals = list(ema.residuals.values()) if ema is not None else []
+    teacher = getattr(module, "teacher", None)  # CR's, once it trains; π0.5 has none
+    residuals = list(teacher.ema.residuals.values()) if teacher is not None else []
     state = [
         t for group in runner.optimizer.state.values() for t in group.values() if isinstance(t, torch.Tensor)
     ]
@@ -198,12 +198,17 @@ def measure(size: str, recipe: str, batch_size: int, model: str, meta: bool) -> 
     with MetaItems():  # warm-up: AdamW state, CR's teacher
         train()
     start, peak = counted_step(runner, module, batch, train)
-    ema = getattr(module, "_ema", None)
-    teacher = 0  # what the EMA teacher adds: its own (trained) weights and the bf16 residuals
-    if ema is not None:
-        residuals = ema.residuals.values()
-        teacher = sum(t.numel() * t.element_size() for t in (*ema.trained_state().values(), *residuals))
-    return {"start_bytes": start, "peak_bytes": peak, "step_bytes": peak - start, "teacher_bytes": teacher}
+    teacher = getattr(module, "teacher", None)
+    teacher_bytes = 0  # what the EMA teacher adds: its own (trained) weights and the bf16 residuals
+    if teacher is not None:
+        tensors = (*teacher.ema.trained_state().values(), *teacher.ema.residuals.values())
+        teacher_bytes = sum(t.numel() * t.element_size() for t in tensors)
+    return {
+        "start_bytes": start,
+        "peak_bytes": peak,
+        "step_bytes": peak - start,
+        "teacher_bytes": teacher_bytes,
+    }
 
 
 def cells() -> list[tuple[str, str, int, str, bool]]:

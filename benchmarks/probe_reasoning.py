@@ -81,9 +81,7 @@ def thought_attention_share(policy, batch) -> tuple[float, float]:
     """The expert's mean attention on the thought tokens (all layers, heads, action tokens) and
     the share of the valid context they are (what uniform attention would give them)."""
     model = policy.model
-    images, img_masks = policy._preprocess_images(batch)
-    tokens, masks = policy._language(batch)
-    context, thoughts = model.think(images, img_masks, tokens, masks, policy.active_thought_slots)
+    context, thoughts = model.think(policy.observation(batch), policy.active_thought_slots)
     if thoughts is None:
         return 0.0, 0.0, {}
     length, count = context.pad.shape[1], thoughts.code.shape[1]

@@ -43,7 +43,9 @@ def plot_latent_trajectories(codes_files: dict[str, str | Path], output: str | P
     everything = np.concatenate([t for runs in trajectories.values() for t in runs])
     mean, axes, explained = pca_2d(everything)
     longest = max(len(t) for runs in trajectories.values() for t in runs)
-    figure, panels = plt.subplots(1, len(trajectories), figsize=(4.5 * len(trajectories), 4), squeeze=False)
+    figure, panels = plt.subplots(  # one PCA space: the panels share their axes, labelled once
+        1, len(trajectories), figsize=(4.5 * len(trajectories), 4), squeeze=False, sharex=True, sharey=True
+    )
     for panel, (name, runs) in zip(panels[0], trajectories.items(), strict=True):
         for run in runs:
             xy = (run - mean) @ axes.T
@@ -61,7 +63,7 @@ def plot_latent_trajectories(codes_files: dict[str, str | Path], output: str | P
             panel.scatter(xy[:1, 0], xy[:1, 1], marker="x", color="black", s=30, zorder=3)
         panel.set_title(f"{name} ({len(runs)} rollouts)")
         panel.set_xlabel(f"PC1 ({explained[0]:.0%})")
-        panel.set_ylabel(f"PC2 ({explained[1]:.0%})")
+    panels[0, 0].set_ylabel(f"PC2 ({explained[1]:.0%})")
     figure.suptitle(f"latent codes z of CR, PCA over all points: {title}")
     figure.colorbar(points, ax=panels[0].tolist(), label="action horizon (time)")
     output = Path(output)

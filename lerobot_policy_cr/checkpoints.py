@@ -7,7 +7,8 @@ A checkpoint directory (or Hub repo) holds
   - with a PEFT adapter (`adapters.py`): PEFT's adapter_config.json (which names the base
     checkpoint) and adapter_model.safetensors, beside policy_buffers.safetensors;
 - teacher.safetensors, in training checkpoints only (never on the Hub): the EMA teacher's
-  trained weights and the EMA's bfloat16 residuals (keys `ema_residual.*`).
+  trained weights and the EMA's bfloat16 residuals (keys `ema_residual.*`), as
+  `teacher.Teacher.checkpoint_state` gives them and `Teacher.load_checkpoint` reads them.
 
 Loading is strict: a missing or unexpected weight is an error, except the CR-only modules of a
 warm start (`CR_ONLY_KEYS`), which are listed in the log. A warm start loads a checkpoint without
@@ -38,13 +39,11 @@ from .adapters import (
     add_adapter,
     load_adapter_state,
 )
-from .ema import EMA
 
 STUDENT_FILE = "model.safetensors"
 TEACHER_FILE = "teacher.safetensors"
 # With an adapter, the policy's buffers (model.safetensors holds them otherwise).
 BUFFERS_FILE = "policy_buffers.safetensors"
-EMA_RESIDUAL = "ema_residual."  # teacher.safetensors keys of the EMA's bfloat16 residuals
 # Keys a π0.5 checkpoint cannot have: the thought interface, the curriculum's step counter and
 # the training noise stream.
 THOUGHT_KEYS = "model.thoughts."
@@ -76,51 +75,16 @@ def save_inference_files(policy, directory: Path, state_dict: dict[str, Tensor] 
 def save_training_checkpoint(policy, directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
     """The inference files and, once training has begun, teacher.safetensors."""
     save_inference_files(policy, directory, state_dict)
-    if policy._ema is not None:
+    if policy.teacher is not None:
         save_torch_state_dict(
-            teacher_state(policy._ema),
+            policy.teacher.checkpoint_state(),
             directory,
             filename_pattern="teacher{suffix}.safetensors",
             max_shard_size="1000GB",
         )
 
 
-def teacher_state(ema: EMA) -> dict[str, Tensor]:
-    """teacher.safetensors: the teacher's trained weights and the EMA's bfloat16 residuals."""
-    residuals = {EMA_RESIDUAL + name: r for name, r in ema.state_dict().items()}
-    return ema.trained_state() | residuals
-
-
 # ------------------------------------------------------------------------------------ reading
-def load_teacher(ema: EMA, teacher_file: str, device: str, shared: dict[str, Tensor]) -> None:
-    """Put teacher.safetensors into the teacher `ema` updates: its weights and residuals must be
-    exactly those of the parameters that train now, in either precision (`EMA.load`). A weight of
-    a parameter the teacher shares
-    with the student (`shared`: frozen, e.g. the language-model heads, which files written before
-    they were frozen still hold) is accepted only where it equals the student's."""
-    state = load_file(teacher_file, device=device)
-    residuals = {k.removeprefix(EMA_RESIDUAL): v for k, v in state.items() if k.startswith(EMA_RESIDUAL)}
-    weights = {k: v for k, v in state.items() if not k.startswith(EMA_RESIDUAL)}
-    trained = ema.trained_state()
-    for name in [k for k in weights if k not in trained and k in shared]:
-        if torch.equal(weights[name], shared[name]):
-            logging.info("%s holds %s, which the teacher shares with the student (equal)", teacher_file, name)
-            del weights[name]
-            residuals.pop(name, None)
-    if set(weights) != set(trained):
-        raise KeyError(
-            f"{teacher_file} does not hold the teacher of the parameters that train now "
-            f"(missing {sorted(set(trained) - set(weights))[:10]}, unexpected "
-            f"{sorted(set(weights) - set(trained))[:10]}): resume with the run's own "
-            "freeze_vision_encoder / train_expert_only / PEFT settings"
-        )
-    if unknown := sorted(set(residuals) - set(trained)):
-        raise KeyError(
-            f"{teacher_file} holds EMA residuals of parameters that do not train now: {unknown[:10]}"
-        )
-    ema.load(weights, residuals)
-
-
 def load_policy(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwargs: dict):
     """A CR checkpoint, or a warm start from a checkpoint without the thought interface (π0.5's,
     `lerobot/pi05_base` or a dir, or a CR base trained with use_thoughts=false).
@@ -136,7 +100,7 @@ def load_policy(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwa
     policy = policy_class(config, **policy_kwargs)
     load_student_state(policy, load_file(student_file), name_or_path)
     if config.verification_enabled:
-        policy._teacher_file = checkpoint_file(name_or_path, TEACHER_FILE, hub_kwargs, required=False)
+        policy.teacher_file = checkpoint_file(name_or_path, TEACHER_FILE, hub_kwargs, required=False)
     return policy
 
 
@@ -218,7 +182,7 @@ def load_adapter_checkpoint(policy_class, name_or_path, config, hub_kwargs: dict
     with torch.no_grad():
         for name in POLICY_BUFFERS:
             getattr(policy, name).copy_(buffers[name])
-    policy._teacher_file = (
+    policy.teacher_file = (
         checkpoint_file(name_or_path, TEACHER_FILE, hub_kwargs, required=False)
         if config.verification_enabled
         else None

@@ -9,9 +9,9 @@ One training step (paper, section "Continuous Reasoning"):
 3. the action expert predicts the flow-matching field over the cache with the chunk-causal
    mask (`CRModel.velocity`);
 4. the EMA teacher encodes the same prefix with its own weights, decodes the student's codes
-   z with its own decoder and predicts the field for the same x_t, t (`CRPolicy.forward`).
-The losses live in `losses.py`, the thought modules in `thoughts.py`, the checkpoint files in
-`checkpoints.py`.
+   z with its own decoder and predicts the field for the same x_t, t (`teacher.Teacher`).
+The losses live in `losses.py`, the thought modules in `thoughts.py`, the teacher in
+`teacher.py`, the checkpoint files in `checkpoints.py`.
 """
 
 import json
@@ -20,6 +20,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 from tempfile import TemporaryDirectory
+from typing import NamedTuple
 
 import torch
 import torch.distributed as dist
@@ -34,12 +35,13 @@ from torch import Tensor, nn
 from .adapters import adapter_config, add_adapter, check_same_adapter, default_targets
 from .backbone import CRPaliGemmaWithExpert, gemma_config
 from .check_checkpoint import pattern_refusals, refuse_unsafe
-from .checkpoints import HUB_KWARGS, load_policy, load_teacher, save_training_checkpoint
+from .checkpoints import HUB_KWARGS, load_policy, save_training_checkpoint
+from .compiling import compiled
 from .configuration_cr import CRConfig
-from .ema import EMA, teacher_copy
 from .hub import model_card, push_folder, write_hub_folder
 from .kv_cache import KVCache, gemma_pass
 from .losses import flow_matching_target, global_imq_mmd, masked_velocity_loss, reconstruction_loss
+from .teacher import Teacher
 from .thoughts import ThoughtInterface
 
 
@@ -79,6 +81,32 @@ def prefix_attention_mask(pad: Tensor) -> Tensor:
     (`embed_prefix`'s att_masks are all 0): every valid token sees every valid token. What
     `make_att_2d_masks` gives for it, without its cumsums (see `suffix_block_mask`)."""
     return pad[:, None, :] & pad[:, :, None]
+
+
+class Observation(NamedTuple):
+    """What π0.5's prefix embeds (`embed_prefix`): one image (B, 3, h, w) and its mask (B,) per
+    camera, the prompt's tokens (B, L) and their attention mask (B, L) (`CRPolicy.observation`)."""
+
+    images: list[Tensor]
+    image_masks: list[Tensor]
+    tokens: Tensor
+    token_masks: Tensor
+
+
+class FlowMatchingSample(NamedTuple):
+    """One flow-matching sample of a batch (`CRPolicy.flow_matching_sample`): x_t (B, H,
+    max_action_dim) at time t (B,), the target field u_t (B, H, action_dim: the dataset's dims)
+    and the valid steps (B, H)."""
+
+    x_t: Tensor
+    time: Tensor
+    u_t: Tensor
+    valid: Tensor
+
+    def error(self, velocity: Tensor) -> Tensor:
+        """(B,) `masked_velocity_loss` of a predicted field (B, H, max_action_dim) against u_t
+        over the dataset's action dims: L_fm for the student's field, L_verify for the teacher's."""
+        return masked_velocity_loss(velocity[..., : self.u_t.shape[-1]], self.u_t, self.valid)
 
 
 @dataclass
@@ -209,10 +237,10 @@ class CRModel(PI05Pytorch):
             checkpoint=self.gradient_checkpointing_enabled and torch.is_grad_enabled(),
         )
 
-    def encode_prefix(self, images, img_masks, tokens, masks) -> Context:
+    def encode_prefix(self, observation: Observation) -> Context:
         """Images and language through the VLM once, into a new cache; the prefix is
         bidirectional and never sees thoughts."""
-        embs, pad, _ = self.embed_prefix(images, img_masks, tokens, masks)
+        embs, pad, _ = self.embed_prefix(*observation)
         cache = KVCache(len(self.vlm.layers))
         mask, positions = prefix_attention_mask(pad), torch.cumsum(pad, dim=1) - 1
         self.gemma_pass(self.vlm, embs, mask, positions, cache, commit=pad.shape[1])
@@ -232,7 +260,7 @@ class CRModel(PI05Pytorch):
         context.pad = torch.cat([context.pad, context.pad.new_ones(batch, kept)], dim=1)
         return hidden
 
-    def think(self, images, img_masks, tokens, masks, num_slots: int) -> tuple[Context, Thoughts | None]:
+    def think(self, observation: Observation, num_slots: int) -> tuple[Context, Thoughts | None]:
         """The prefix and sequential thoughts (paper, "Instantiating continuous reasoning as
         structured thoughts"), in num_slots + 2 VLM passes over the cache (1 without slots).
 
@@ -245,10 +273,11 @@ class CRModel(PI05Pytorch):
         extra pass (`benchmarks/README.md`, "Cost over π0.5"). Runs with gradients in training
         (no teacher forcing). Thoughts are None when no slot is active.
         """
-        context = self.encode_prefix(images, img_masks, tokens, masks)
+        context = self.encode_prefix(observation)
         if not num_slots:
             return context, None
-        queries = [q.expand(tokens.shape[0], 1, -1) for q in self.thoughts.slot_queries[:num_slots, None]]
+        batch = observation.tokens.shape[0]
+        queries = [q.expand(batch, 1, -1) for q in self.thoughts.slot_queries[:num_slots, None]]
         hidden = self._append(context, queries[0], read_last=True)
         taus, codes, tau_hats = [], [], []
         for i in range(num_slots):
@@ -271,10 +300,7 @@ class CRModel(PI05Pytorch):
 
     def act_from_codes(
         self,
-        images,
-        img_masks,
-        tokens,
-        masks,
+        observation: Observation,
         codes: Tensor,
         x_t: Tensor,
         time: Tensor,
@@ -286,7 +312,7 @@ class CRModel(PI05Pytorch):
         decode/expert path: the prefix never attends to thoughts."""
         if prefix is None:
             with torch.no_grad():
-                prefix = self.encode_prefix(images, img_masks, tokens, masks)
+                prefix = self.encode_prefix(observation)
         context = prefix.prefix()
         self.commit_codes(context, codes)
         return self.velocity(context, x_t, time)
@@ -305,25 +331,25 @@ class CRModel(PI05Pytorch):
         return self.action_out_proj(suffix_out.float())
 
     def forward(
-        self, images, img_masks, tokens, masks, x_t, time, num_slots
+        self, observation: Observation, x_t: Tensor, time: Tensor, num_slots: int
     ) -> tuple[Tensor, Thoughts | None, Context]:
         """The student's training pass: prefix, thoughts (with gradients), then v_theta for x_t at
         t; and the context (prefix and committed thoughts) it read."""
-        context, thoughts = self.think(images, img_masks, tokens, masks, num_slots)
+        context, thoughts = self.think(observation, num_slots)
         return self.velocity(context, x_t, time), thoughts, context
 
     @torch.no_grad()
     def sample_actions(
-        self, images, img_masks, tokens, masks, noise=None, num_steps=None, num_slots=0, **rtc_kwargs
+        self, observation: Observation, noise=None, num_steps=None, num_slots=0, **rtc_kwargs
     ) -> tuple[Tensor, Thoughts | None]:
         """Thoughts once per horizon, then `num_steps` Euler steps of all K chunks over the cache.
 
         Returns the actions (B, H, max_action_dim) from t=1 (noise) to t=0, and the thoughts.
         """
         if noise is None:
-            shape = (tokens.shape[0], self.config.chunk_size, self.config.max_action_dim)
-            noise = self.sample_noise(shape, tokens.device)
-        context, thoughts = self.think(images, img_masks, tokens, masks, num_slots)
+            shape = (observation.tokens.shape[0], self.config.chunk_size, self.config.max_action_dim)
+            noise = self.sample_noise(shape, observation.tokens.device)
+        context, thoughts = self.think(observation, num_slots)
         actions = euler_integrate(
             lambda x_t, time: self.velocity(context, x_t, time),
             noise,
@@ -335,20 +361,10 @@ class CRModel(PI05Pytorch):
         return actions, thoughts
 
 
-def compiled(function, mode: str):
-    """torch.compile(function, mode=mode), traced so that a checkpoint region may keep a forward
-    side effect. With `gradient_checkpointing=true` π0.5 embeds images inside a checkpoint region,
-    and transformers' vision tower there records its outputs by setting a context variable;
-    dynamo breaks the graph at such a side effect unless it is told not to replay it when
-    backward recomputes the region. The recomputation needs none of it (only tensors flow out of
-    CR's and π0.5's checkpointed regions), so every pass stays one graph."""
-    patch = torch._dynamo.config.patch(skip_fwd_side_effects_in_bwd_under_checkpoint=True)
-    return patch(torch.compile(function, mode=mode))
-
-
 class CRPolicy(PI05Policy):
-    """The `cr` policy: a student `CRModel` (`model`), its EMA teacher (`teacher`, built when
-    training starts) and the curriculum's step counter (`training_step`, advanced by `update()`).
+    """The `cr` policy: a student `CRModel` (`model`), its EMA teacher (`teacher`, a
+    `teacher.Teacher` built when training starts) and the curriculum's step counter
+    (`training_step`, advanced by `update()`).
 
     Inherits π0.5's image preprocessing, action padding, RTC set-up, `select_action` queue and
     `reset`. Checkpoints hold the student in model.safetensors and the teacher in
@@ -377,13 +393,9 @@ class CRPolicy(PI05Policy):
         self.register_buffer("training_step", torch.zeros((), dtype=torch.long))
         seed = int(torch.randint(0, 2**62, (), device="cpu"))  # the run's seed (lerobot-train seeds first)
         self.register_buffer("rng_state", torch.Generator().manual_seed(seed).get_state())
-        self.teacher: CRModel | None = None  # built by the first training forward: see `_ensure_teacher`
-        self._ema: EMA | None = None
-        # The VLM frozen (train_expert_only, a frozen LM): the teacher's prefix pass would compute
-        # exactly the student's, which it then reuses (set with the teacher).
-        self._teacher_shares_prefix = False
-        self._teacher_pass = None  # teacher.act_from_codes, compiled with compile_model=true
-        self._teacher_file: str | None = None
+        self.teacher: Teacher | None = None  # built by the first training forward: `ensure_teacher`
+        # teacher.safetensors the teacher starts from (a resumed run; set by `checkpoints.load_policy`)
+        self.teacher_file: str | None = None
         if config.gradient_checkpointing:
             self.model.gradient_checkpointing_enable()
         if not config.use_thoughts:
@@ -397,7 +409,7 @@ class CRPolicy(PI05Policy):
         student's training pass (prefix, thoughts, action expert) and its sampling (prefix,
         thoughts, every denoising step), each one graph. The compiled functions live on the
         policy, not on `model`, so the teacher (a deep copy of `model`) never runs the student's.
-        The teacher's pass (`act_from_codes`) is compiled the same way when the teacher is built.
+        The teacher's pass (`Teacher.forward`) is compiled the same way when the teacher is built.
         The curriculum compiles one graph per number of active slots and pass; the last stage's
         are reused from then on, with `gradient_checkpointing=true` too (`compiled`)."""
         torch.set_float32_matmul_precision("high")
@@ -408,27 +420,15 @@ class CRPolicy(PI05Policy):
     def get_optim_params(self):
         return self.model.parameters()
 
-    def _ensure_teacher(self) -> CRModel:
+    def ensure_teacher(self) -> Teacher:
         """The EMA teacher, built when the policy first computes its losses, so that inference
-        (lerobot-eval, the policy server) never holds a second copy of the weights. It shares
-        the student's frozen parameters (`teacher_copy`) and starts as the student, or as the
-        checkpoint's teacher.safetensors when resuming."""
+        (lerobot-eval, the policy server) never holds a second copy of the weights. It starts as
+        the student, or as `teacher_file` when resuming."""
         if self.teacher is None:
-            teacher = teacher_copy(self.model)
-            teacher.rtc_processor = None
-            ema = EMA(teacher, self.model)
-            if self._teacher_file is not None:
-                device = str(next(teacher.parameters()).device)
-                shared = {n: p for n, p in self.model.named_parameters() if not p.requires_grad}
-                load_teacher(ema, self._teacher_file, device, shared)
-            self.teacher, self._ema = teacher, ema
-            self._teacher_pass = teacher.act_from_codes
-            if self.config.compile_model:  # as the student's pass: one graph per curriculum stage
-                self._teacher_pass = compiled(teacher.act_from_codes, self.config.compile_mode)
-            student_vlm, teacher_vlm = (m.paligemma_with_expert.paligemma for m in (self.model, teacher))
-            self._teacher_shares_prefix = all(
-                s is t for s, t in zip(student_vlm.parameters(), teacher_vlm.parameters(), strict=True)
-            )
+            compile_mode = self.config.compile_mode if self.config.compile_model else None
+            self.teacher = Teacher(self.model, compile_mode)
+            if self.teacher_file is not None:
+                self.teacher.load_checkpoint(self.teacher_file)
         return self.teacher
 
     @property
@@ -440,8 +440,8 @@ class CRPolicy(PI05Policy):
         """After each optimizer step: advance the curriculum and the EMA teacher,
         theta_bar <- gamma theta_bar + (1 - gamma) theta (`ema.EMA`)."""
         self.training_step += 1
-        if self._ema is not None:
-            self._ema.update(self.config.ema_decay)
+        if self.teacher is not None:
+            self.teacher.update(self.config.ema_decay)
 
     def _draw_training_noise(self, batch_size: int, num_slots: int, device) -> tuple[Tensor, Tensor, Tensor]:
         """eps (B, H, max_action_dim) ~ N(0, I), t (B,) ~ π0.5's Beta time, prior (B * N, d_z) ~ N(0, I).
@@ -466,7 +466,9 @@ class CRPolicy(PI05Policy):
             prior = torch.randn(batch_size * num_slots, self.config.latent_dim)
         return noise.to(device), time.to(device), prior.to(device)
 
-    def _language(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+    def observation(self, batch: dict[str, Tensor]) -> Observation:
+        """The model's input of a preprocessed batch: π0.5's image preprocessing (resize, pad,
+        [-1, 1], a mask per camera) and the tokenised prompt."""
         if OBS_LANGUAGE_TOKENS not in batch:
             raise ValueError(
                 f"The batch has no '{OBS_LANGUAGE_TOKENS}': run it through the CR preprocessor "
@@ -479,7 +481,7 @@ class CRPolicy(PI05Policy):
                 f"{self.config.vocab_size}) of tokenizer {self.config.tokenizer_name!r}: pass "
                 "--policy.vocab_size=<the tokenizer's vocabulary size> or a matching --policy.tokenizer_name"
             )
-        return tokens, batch[OBS_LANGUAGE_ATTENTION_MASK]
+        return Observation(*self._preprocess_images(batch), tokens, batch[OBS_LANGUAGE_ATTENTION_MASK])
 
     def loss_weights(self) -> dict[str, float]:
         """The weight of each loss term this configuration has (absent terms are ablated)."""
@@ -490,29 +492,25 @@ class CRPolicy(PI05Policy):
             weights["verify"] = self.config.verify_weight
         return weights
 
-    def flow_matching_targets(
+    def flow_matching_sample(
         self, batch: dict[str, Tensor], actions: Tensor, noise: Tensor, time: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """x_t (B, H, max_action_dim), u_t (B, H, action_dim: the dataset's dims) of
-        `flow_matching_target` for the padded actions, ε and t, and the valid steps (B, H):
-        those the batch does not mark `action_is_pad`."""
+    ) -> FlowMatchingSample:
+        """x_t and u_t of `flow_matching_target` for the padded actions, ε and t, u_t cut to the
+        dataset's action dims, and the valid steps: those the batch does not mark `action_is_pad`."""
         x_t, u_t = flow_matching_target(actions, noise, time)
         u_t = u_t[..., : self.config.output_features[ACTION].shape[0]]
         valid = ~batch["action_is_pad"] if "action_is_pad" in batch else torch.ones_like(u_t[..., 0], dtype=torch.bool)  # fmt: skip
-        return x_t, u_t, valid
+        return FlowMatchingSample(x_t, time, u_t, valid)
 
     def compute_losses(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], Thoughts | None]:
         """Every term of the objective per sample, (B,) each (MMD, a batch term, is broadcast)."""
-        images, img_masks = self._preprocess_images(batch)
-        tokens, masks = self._language(batch)
+        observation = self.observation(batch)
         actions = self.prepare_action(batch)
         num_slots = self.active_thought_slots
         noise, time, prior = self._draw_training_noise(actions.shape[0], num_slots, actions.device)
-        x_t, u_t, valid = self.flow_matching_targets(batch, actions, noise, time)
-        velocity, thoughts, context = self._student_pass(
-            images, img_masks, tokens, masks, x_t, time, num_slots
-        )
-        losses = {"fm": masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)}
+        sample = self.flow_matching_sample(batch, actions, noise, time)
+        velocity, thoughts, context = self._student_pass(observation, sample.x_t, time, num_slots)
+        losses = {"fm": sample.error(velocity)}
         zero = torch.zeros_like(losses["fm"])
         if self.config.wae_enabled and thoughts is None:
             losses["wae_rec"] = losses["mmd"] = zero
@@ -521,22 +519,11 @@ class CRPolicy(PI05Policy):
             losses["wae_rec"] = reconstruction_loss(tau, tau_hat)
             losses["mmd"] = global_imq_mmd(code.flatten(0, 1), prior, self.config.imq_scales).expand_as(zero)
         if self.config.verification_enabled:
-            self._ensure_teacher()
+            teacher = self.ensure_teacher()
             losses["verify"] = (
                 zero
                 if thoughts is None
-                else self._verify_loss(
-                    images,
-                    img_masks,
-                    tokens,
-                    masks,
-                    thoughts.code,
-                    x_t,
-                    time,
-                    u_t,
-                    valid,
-                    context if self._teacher_shares_prefix else None,
-                )  # fmt: skip
+                else self._verify_loss(teacher, observation, thoughts, context, sample)
             )
         return losses, thoughts
 
@@ -553,16 +540,20 @@ class CRPolicy(PI05Policy):
         code = self.model.thoughts.encode(tau)
         return tau, code, self.model.thoughts.decode(code)
 
+    @staticmethod
     def _verify_loss(
-        self, images, img_masks, tokens, masks, codes, x_t, time, u_t, valid, prefix=None
+        teacher: Teacher,
+        observation: Observation,
+        thoughts: Thoughts,
+        context: Context,
+        sample: FlowMatchingSample,
     ) -> Tensor:
         """L_verify (B,) = ||v_theta_bar(o, x, x_t, t; p_psi_bar(z)) - u_t||^2 over valid steps
-        (`masked_velocity_loss`): the teacher acts from the student's codes z (paper, "Reusable
-        reasoning through self-verification"); its gradient reaches the student only through z.
-        `prefix`: the student's context, whose prefix the teacher reuses when its VLM is the
-        student's (`_teacher_shares_prefix`)."""
-        velocity = self._teacher_pass(images, img_masks, tokens, masks, codes, x_t, time, prefix)
-        return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid)
+        (`masked_velocity_loss`): the teacher acts from the student's codes z = `thoughts.code`
+        (paper, "Reusable reasoning through self-verification"); its gradient reaches the student
+        only through z. `context`: the student's, whose prefix the teacher reuses when its VLM
+        is the student's (`Teacher.shares_prefix`)."""
+        return sample.error(teacher(observation, thoughts.code, sample.x_t, sample.time, context))
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """L = L_fm + lambda_rec L_rec + lambda_mmd MMD + lambda_verify L_verify: a scalar, or (B,)
@@ -584,13 +575,10 @@ class CRPolicy(PI05Policy):
         """(B, H, action_dim) actions; `noise` (B, H, max_action_dim) may be given, and the RTC
         arguments `inference_delay`, `prev_chunk_left_over`, `execution_horizon`."""
         self.eval()
-        images, img_masks = self._preprocess_images(batch)
-        tokens, masks = self._language(batch)
+        observation = self.observation(batch)
         if self.config.compile_model:  # max-autotune on CUDA replays CUDA graphs: a new step each call
             torch.compiler.cudagraph_mark_step_begin()
-        actions, thoughts = self._sample_actions(
-            images, img_masks, tokens, masks, num_slots=self.active_thought_slots, **kwargs
-        )
+        actions, thoughts = self._sample_actions(observation, num_slots=self.active_thought_slots, **kwargs)
         codes = None if thoughts is None else thoughts.code
         if self.config.compile_model:  # the next replay overwrites these; the queue and RTC keep them
             actions, codes = actions.clone(), None if codes is None else codes.clone()
@@ -642,14 +630,14 @@ class CRPolicy(PI05Policy):
         base = str(self.config.pretrained_path)
         requested.base_model_name_or_path = str(Path(base).resolve()) if os.path.isdir(base) else base
         add_adapter(self.model, requested)
-        if self._teacher_file is not None:
+        if self.teacher_file is not None:
             logging.info(
                 "CR: the teacher of %s is an EMA of the full model; the adapter's teacher starts as the "
                 "student and follows the adapter.",
                 base,
             )
-            self._teacher_file = None
-        self.teacher, self._ema = None, None
+            self.teacher_file = None
+        self.teacher = None
         return self
 
     # --------------------------------------------------- checkpoints (checkpoints.py)

@@ -20,8 +20,6 @@ import json
 import torch
 from torch import Tensor
 
-from .losses import masked_velocity_loss
-
 CODE_SOURCES = ("student", "shuffled", "zero")
 CONSUMERS = ("teacher", "student")
 
@@ -51,27 +49,24 @@ def resolve_consumer(config, consumer: str | None) -> str:
 
 
 def flow_matching_inputs(policy, batch: dict[str, Tensor], seed: int):
-    """The model inputs and a flow-matching target of a preprocessed batch, eps and t drawn from
-    `seed` (the CPU generator only, restored after): (images, img_masks, tokens, masks), x_t, t,
-    u_t (B, H, action_dim) and the valid steps (B, H)."""
-    images, img_masks = policy._preprocess_images(batch)
-    tokens, masks = policy._language(batch)
+    """The model's `Observation` of a preprocessed batch and a `FlowMatchingSample` of it, eps and
+    t drawn from `seed` (the CPU generator only, restored after)."""
+    observation = policy.observation(batch)
     actions = policy.prepare_action(batch)
     with torch.random.fork_rng(devices=[]):
         torch.default_generator.manual_seed(seed)
         noise = policy.model.sample_noise(actions.shape, "cpu").to(actions.device)
         time = policy.model.sample_time(actions.shape[0], "cpu").to(actions.device)
-    x_t, u_t, valid = policy.flow_matching_targets(batch, actions, noise, time)
-    return (images, img_masks, tokens, masks), x_t, time, u_t, valid
+    return observation, policy.flow_matching_sample(batch, actions, noise, time)
 
 
 @torch.no_grad()
 def flow_matching_error(policy, batch: dict[str, Tensor], seed: int = 0) -> float:
     """The student's L_fm (`masked_velocity_loss`, mean over the batch) on a preprocessed batch,
     thinking with the curriculum's active slots as at inference; eps and t drawn from `seed`."""
-    inputs, x_t, time, u_t, valid = flow_matching_inputs(policy, batch, seed)
-    velocity, _, _ = policy.model(*inputs, x_t, time, policy.active_thought_slots)
-    return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid).mean().item()
+    observation, sample = flow_matching_inputs(policy, batch, seed)
+    velocity, _, _ = policy.model(observation, sample.x_t, sample.time, policy.active_thought_slots)
+    return sample.error(velocity).mean().item()
 
 
 @torch.no_grad()
@@ -81,22 +76,21 @@ def reusability_losses(
     """The consumer's mean flow-matching error over a preprocessed batch (B >= 2) for each code
     source; ε and t drawn from `seed`. The teacher (the default where there is one) gives L_verify."""
     consumer = resolve_consumer(policy.config, consumer)
-    inputs, x_t, time, u_t, valid = flow_matching_inputs(policy, batch, seed)
-    if x_t.shape[0] < 2:
+    observation, sample = flow_matching_inputs(policy, batch, seed)
+    if sample.x_t.shape[0] < 2:
         raise ValueError(
             "reusability needs a batch of at least 2 samples (the shuffled codes are another sample's)"
         )
-    _, thoughts = policy.model.think(*inputs, max(policy.active_thought_slots, 1))
+    _, thoughts = policy.model.think(observation, max(policy.active_thought_slots, 1))
     codes = {
         "student": thoughts.code,
         "shuffled": thoughts.code.roll(1, 0),
         "zero": torch.zeros_like(thoughts.code),
     }
-    model = policy._ensure_teacher() if consumer == "teacher" else policy.model
+    model = policy.ensure_teacher().network if consumer == "teacher" else policy.model
 
     def error(z: Tensor) -> float:
-        velocity = model.act_from_codes(*inputs, z, x_t, time)
-        return masked_velocity_loss(velocity[..., : u_t.shape[-1]], u_t, valid).mean().item()
+        return sample.error(model.act_from_codes(observation, z, sample.x_t, sample.time)).mean().item()
 
     return {name: error(z) for name, z in codes.items()}
 
@@ -141,7 +135,7 @@ def reusability_scores(
     consumer: by default the teacher, or the student where the policy has no teacher)."""
     policy, held_out = held_out_batches(policy_path, dataset_root, batches, batch_size, device)
     consumer = resolve_consumer(policy.config, consumer)
-    if consumer == "teacher" and policy._teacher_file is None:
+    if consumer == "teacher" and policy.teacher_file is None:
         raise FileNotFoundError(
             f"{policy_path} has no teacher.safetensors: pass a lerobot-train checkpoint directory "
             "(checkpoints/<step>/pretrained_model), which holds the EMA teacher"

@@ -32,7 +32,7 @@ def recording(update_policy, out_dir):
             "student": {
                 n: p.detach().clone() for n, p in unwrapped.model.named_parameters() if p.requires_grad
             },
-            "teacher": {n: t.detach().clone() for n, (t, _) in unwrapped._ema.pairs.items()},
+            "teacher": {n: t.detach().clone() for n, (t, _) in unwrapped.teacher.ema.pairs.items()},
         }
         torch.save(record, os.path.join(out_dir, f"rank{accelerator.process_index}_step{step}.pt"))
         return result

@@ -36,7 +36,8 @@ def test_save_load_gives_identical_actions_teacher_and_step(tmp_path):
     )
     assert loaded.teacher is None  # read from teacher.safetensors once it trains
     loaded(batch)
-    for a, b in zip(policy.teacher.state_dict().values(), loaded.teacher.state_dict().values(), strict=True):
+    teachers = policy.teacher.network, loaded.teacher.network
+    for a, b in zip(*(teacher.state_dict().values() for teacher in teachers), strict=True):
         assert torch.equal(a, b)
 
 
@@ -46,7 +47,8 @@ def test_inference_artefact_without_teacher_loads_and_teacher_starts_as_student(
     (tmp_path / "teacher.safetensors").unlink()
     loaded = CRPolicy.from_pretrained(tmp_path)
     loaded(tiny_batch(loaded.config))
-    for a, b in zip(loaded.model.state_dict().values(), loaded.teacher.state_dict().values(), strict=True):
+    teacher = loaded.teacher.network
+    for a, b in zip(loaded.model.state_dict().values(), teacher.state_dict().values(), strict=True):
         assert torch.equal(a, b)
 
 
@@ -73,7 +75,7 @@ def test_pi05_checkpoint_warm_starts_student_and_teacher_strictly(tmp_path, capl
     loaded(tiny_batch(loaded.config))  # the first training forward builds the teacher
     for key, value in state.items():
         assert torch.equal(loaded.state_dict()[key], value)
-        assert torch.equal(loaded.teacher.state_dict()[key.removeprefix("model.")], value)
+        assert torch.equal(loaded.teacher.network.state_dict()[key.removeprefix("model.")], value)
     assert torch.equal(loaded.model.thoughts.slot_queries, fresh.model.thoughts.slot_queries)  # fresh init
     assert int(loaded.training_step) == 0
 
@@ -105,7 +107,7 @@ def test_pi05_like_checkpoint_warm_starts_cr_as_a_new_run_with_the_base_as_teach
     assert loaded.active_thought_slots == 2
     loaded.train()
     loaded(tiny_batch(config))  # the first training forward builds the teacher
-    teacher = loaded.teacher.state_dict()
+    teacher = loaded.teacher.network.state_dict()
     for key, value in base_state.items():
         assert torch.equal(teacher[key.removeprefix("model.")], value), key
     for key in new:

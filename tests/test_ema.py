@@ -4,7 +4,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from lerobot_policy_cr.checkpoints import EMA_RESIDUAL
+from lerobot_policy_cr.teacher import EMA_RESIDUAL
 from lerobot_policy_cr.modeling_cr import CRPolicy
 from tiny import tiny_batch, tiny_config, train_steps
 
@@ -13,12 +13,12 @@ def make_policy(**overrides) -> CRPolicy:
     torch.manual_seed(0)
     policy = CRPolicy(tiny_config(**overrides))
     policy.train()
-    policy._ensure_teacher()
+    policy.ensure_teacher()
     return policy
 
 
 def trained_teacher_params(policy) -> dict[str, torch.Tensor]:
-    teacher = dict(policy.teacher.named_parameters())
+    teacher = dict(policy.teacher.network.named_parameters())
     return {n: teacher[n] for n, p in policy.model.named_parameters() if p.requires_grad}
 
 
@@ -66,7 +66,7 @@ def test_bfloat16_teacher_follows_a_float32_reference_ema_to_bf16_resolution():
 
 def test_float32_update_is_one_exact_lerp_and_keeps_no_residual():
     policy = make_policy(ema_decay=0.75)
-    assert policy._ema.state_dict() == {}
+    assert policy.teacher.ema.state_dict() == {}
     move_student(policy, 0.5, seed=1)
     before = {n: t.detach().clone() for n, t in trained_teacher_params(policy).items()}
     student = dict(policy.model.named_parameters())
@@ -78,7 +78,7 @@ def test_float32_update_is_one_exact_lerp_and_keeps_no_residual():
 
 def test_frozen_parameters_are_shared_and_only_trained_ones_are_saved(tmp_path):
     policy = make_policy(freeze_vision_encoder=True, train_expert_only=True)
-    student, teacher = dict(policy.model.named_parameters()), dict(policy.teacher.named_parameters())
+    student, teacher = dict(policy.model.named_parameters()), dict(policy.teacher.network.named_parameters())
     frozen = {n for n, p in student.items() if not p.requires_grad}
     assert any("vision_tower" in n for n in frozen) and any("language_model" in n for n in frozen)
     assert all(teacher[n] is student[n] for n in frozen)
@@ -87,8 +87,8 @@ def test_frozen_parameters_are_shared_and_only_trained_ones_are_saved(tmp_path):
     assert set(load_file(tmp_path / "teacher.safetensors")) == set(student) - frozen
     loaded = CRPolicy.from_pretrained(tmp_path)
     loaded.train()
-    loaded._ensure_teacher()
-    assert all(dict(loaded.teacher.named_parameters())[n] is p for n, p in loaded.model.named_parameters()
+    loaded.ensure_teacher()
+    assert all(dict(loaded.teacher.network.named_parameters())[n] is p for n, p in loaded.model.named_parameters()
                if not p.requires_grad)  # fmt: skip
 
 
@@ -96,7 +96,7 @@ def test_the_teacher_shares_every_parameter_no_loss_reaches_and_those_never_chan
     """The language-model heads get no gradient from any loss: shared with the student, not copied;
     every parameter the teacher copies gets a gradient, and no shared one ever does or moves."""
     policy = make_policy()
-    student, teacher = dict(policy.model.named_parameters()), dict(policy.teacher.named_parameters())
+    student, teacher = dict(policy.model.named_parameters()), dict(policy.teacher.network.named_parameters())
     shared = {n for n in student if teacher[n] is student[n]}
     assert {n for n in shared if n.endswith("lm_head.weight")} == {
         "paligemma_with_expert.paligemma.lm_head.weight",
@@ -131,8 +131,8 @@ def test_a_teacher_file_that_still_holds_the_untrained_heads_resumes(tmp_path):
     loaded = CRPolicy.from_pretrained(tmp_path)
     loaded.train()
     loaded(tiny_batch(loaded.config))
-    for name, value in policy._ema.trained_state().items():
-        assert torch.equal(loaded._ema.trained_state()[name], value)
+    for name, value in policy.teacher.ema.trained_state().items():
+        assert torch.equal(loaded.teacher.ema.trained_state()[name], value)
     heads["paligemma_with_expert.paligemma.lm_head.weight"] += 1.0  # a head that differs is not the student's
     save_file(saved | heads, tmp_path / "teacher.safetensors")
     loaded = CRPolicy.from_pretrained(tmp_path)
@@ -155,12 +155,11 @@ def test_resume_continues_the_teacher_and_its_residuals_exactly(tmp_path, dtype)
     resumed_optimizer = torch.optim.SGD(resumed.get_optim_params(), lr=0.05)
     train_steps(policy, optimizer, 2)
     train_steps(resumed, resumed_optimizer, 2)
-    for (name, a), b in zip(
-        policy.teacher.state_dict().items(), resumed.teacher.state_dict().values(), strict=True
-    ):
+    teachers = policy.teacher.network, resumed.teacher.network
+    for (name, a), b in zip(teachers[0].state_dict().items(), teachers[1].state_dict().values(), strict=True):
         assert torch.equal(a, b), name
-    for name, residual in policy._ema.state_dict().items():
-        assert torch.equal(residual, resumed._ema.state_dict()[name]), name
+    for name, residual in policy.teacher.ema.state_dict().items():
+        assert torch.equal(residual, resumed.teacher.ema.state_dict()[name]), name
 
 
 def test_a_teacher_file_of_other_trained_parameters_is_an_error(tmp_path):
@@ -183,8 +182,8 @@ def test_bfloat16_update_over_many_chunks_equals_the_whole_tensor_compensated_su
     policy.update()
     move_student(policy, 0.05, seed=1)
     target, residual, source = (
-        dict(policy.teacher.named_parameters()),
-        policy._ema.residuals,
+        dict(policy.teacher.network.named_parameters()),
+        policy.teacher.ema.residuals,
         dict(policy.model.named_parameters()),
     )
     names = [n for n in residual if target[n].numel() > 3 * ema.CHUNK]
@@ -214,16 +213,16 @@ def test_a_teacher_resumed_in_the_other_precision_keeps_its_ema(tmp_path, saved,
     config.dtype = resumed
     loaded = CRPolicy.from_pretrained(tmp_path, config=config)
     loaded.train()
-    loaded._ensure_teacher()
+    loaded.ensure_teacher()
     teacher = trained_teacher_params(loaded)
-    bf16 = [n for n in teacher if f"{EMA_RESIDUAL}{n}" in file or n in loaded._ema.residuals]
+    bf16 = [n for n in teacher if f"{EMA_RESIDUAL}{n}" in file or n in loaded.teacher.ema.residuals]
     assert bf16
     for name in bf16:
         if saved == "bfloat16":
             expected = file[name].float() + file[f"{EMA_RESIDUAL}{name}"].float()
             assert teacher[name].dtype == torch.float32 and torch.equal(teacher[name], expected), name
         else:
-            residual = loaded._ema.residuals[name]
+            residual = loaded.teacher.ema.residuals[name]
             assert teacher[name].dtype == torch.bfloat16 and residual.abs().sum() > 0, name
             error = (teacher[name].float() + residual.float() - file[name]).abs()
             assert (error <= bf16_ulp(file[name]) * 2**-7).all(), name
@@ -268,19 +267,19 @@ def test_the_fused_update_equals_the_per_tensor_update_to_the_bit(monkeypatch, d
 
     monkeypatch.setattr(module, "CHUNK", 1000)
     fused, reference = make_policy(dtype=dtype), make_policy(dtype=dtype)
-    sizes = [sum(group[3]) for group in fused._ema._groups]
+    sizes = [sum(group[3]) for group in fused.teacher.ema._groups]
     if dtype == "bfloat16":
-        assert max(len(group[0]) for group in fused._ema._groups) > 1 and max(sizes) <= 1000
-        assert any(p.numel() > 1000 for p, _ in fused._ema.pairs.values())
+        assert max(len(group[0]) for group in fused.teacher.ema._groups) > 1 and max(sizes) <= 1000
+        assert any(p.numel() > 1000 for p, _ in fused.teacher.ema.pairs.values())
     for step in range(3):
         for policy in (fused, reference):
             move_student(policy, 0.05, seed=step)
-        fused._ema.update(fused.config.ema_decay)
-        per_tensor_update(reference._ema, reference.config.ema_decay)
+        fused.teacher.ema.update(fused.config.ema_decay)
+        per_tensor_update(reference.teacher.ema, reference.config.ema_decay)
         for (name, (w, _)), (_, (w_ref, _)) in zip(
-            fused._ema.pairs.items(), reference._ema.pairs.items(), strict=True
+            fused.teacher.ema.pairs.items(), reference.teacher.ema.pairs.items(), strict=True
         ):
             assert torch.equal(w, w_ref), (step, name)
-        for name, r in fused._ema.residuals.items():
-            assert torch.equal(r, reference._ema.residuals[name]), (step, name)
-    assert any(bool(r.any()) for r in fused._ema.residuals.values()) == (dtype == "bfloat16")
+        for name, r in fused.teacher.ema.residuals.items():
+            assert torch.equal(r, reference.teacher.ema.residuals[name]), (step, name)
+    assert any(bool(r.any()) for r in fused.teacher.ema.residuals.values()) == (dtype == "bfloat16")

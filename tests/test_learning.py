@@ -49,7 +49,7 @@ def test_sampling_integrates_from_noise_as_pi05s_sampler():
     policy = CRPolicy(tiny_config(**PI05_LIKE)).eval()
     inputs = model_inputs(policy, tiny_batch(policy.config))
     noise = torch.randn(2, 16, 32)
-    ours, _ = policy.model.sample_actions(*inputs, noise=noise, num_slots=0)
+    ours, _ = policy.model.sample_actions(inputs, noise=noise, num_slots=0)
     theirs = PI05Pytorch.sample_actions(policy.model, *inputs, noise=noise)
     assert torch.allclose(ours, theirs, atol=1e-5)
 

@@ -72,14 +72,13 @@ def test_the_compiled_passes_build_no_mask_from_a_cumsum():
     config.input_features = camera | {"observation.state": config.input_features["observation.state"]}
     policy = CRPolicy(config)
     batch = tiny_batch(config, batch_size=1)
-    images, img_masks = policy._preprocess_images(batch)
-    tokens, masks = policy._language(batch)
+    observation = policy.observation(batch)
     sample = torch.compile(policy.model.sample_actions, backend=capture, fullgraph=True)
     with torch.no_grad():
-        sample(images, img_masks, tokens, masks, num_slots=2)
+        sample(observation, num_slots=2)
     noise = torch.zeros(1, config.chunk_size, config.max_action_dim)
     train = torch.compile(policy.model.forward, backend=capture, fullgraph=True)
-    train(images, img_masks, tokens, masks, noise, torch.full((1,), 0.5), 2)
+    train(observation, noise, torch.full((1,), 0.5), 2)
 
     def cumsums(graph_module) -> int:
         return sum("cumsum" in str(node.target) for node in graph_module.graph.nodes)

@@ -52,7 +52,7 @@ def test_sequential_cached_thoughts_equal_a_cache_free_recomputation(grad):
     policy = make_policy(num_thought_slots=3)
     inputs = model_inputs(policy, tiny_batch(policy.config))
     with torch.set_grad_enabled(grad):
-        context, thoughts = policy.model.think(*inputs, 3)
+        context, thoughts = policy.model.think(inputs, 3)
         tau, tau_hat = cache_free_thoughts(policy.model, inputs, 3)
     assert thoughts.tau.shape == (2, 3, 64) and thoughts.code.shape == (2, 3, 128)
     assert torch.allclose(thoughts.tau, tau, atol=1e-5)
@@ -66,7 +66,7 @@ def test_cached_action_expert_equals_joint_attention_over_prefix_thoughts_and_ac
     whole sequence [prefix, committed thoughts, actions] with the CR mask."""
     model, inputs, x_t, time = expert_inputs()
     with torch.no_grad():
-        context, thoughts = model.think(*inputs, 2)
+        context, thoughts = model.think(inputs, 2)
         cached = model.velocity(context, x_t, time)
         embs, pad, att = model.embed_prefix(*inputs)
         suffix, suffix_pad, _, cond = model.embed_suffix(x_t, time)
@@ -95,7 +95,7 @@ def test_the_expert_reads_the_prefix_only_when_asked(reads_prefix):
     thoughts: replacing the prefix's cached keys and values changes nothing."""
     model, inputs, x_t, time = expert_inputs(expert_reads_prefix=reads_prefix)
     with torch.no_grad():
-        context, _ = model.think(*inputs, 2)
+        context, _ = model.think(inputs, 2)
         before = model.velocity(context, x_t, time)
         for layer in range(len(context.cache.keys)):  # segment 0 is the prefix's
             context.cache.keys[layer][0] = torch.randn_like(context.cache.keys[layer][0])
@@ -123,7 +123,7 @@ def test_thought_causality():
         model.thoughts.decode = perturbed
         try:
             with torch.no_grad():
-                context, thoughts = model.think(*inputs, 2)
+                context, thoughts = model.think(inputs, 2)
                 return thoughts, model.velocity(context, x_t, time)
         finally:
             del model.thoughts.decode
@@ -131,8 +131,7 @@ def test_thought_causality():
     base, v_base = run()
     _, v_changed = run(perturb_second=True)
     assert not torch.allclose(v_base, v_changed)  # the action expert consumes tau_hat_2
-    images, img_masks, tokens, masks = inputs
-    other = ([images[0] + 0.5, images[1]], img_masks, tokens, masks)
+    other = inputs._replace(images=[inputs.images[0] + 0.5, inputs.images[1]])
     moved, _ = run(inputs=other)
     assert not torch.allclose(base.tau[:, 0], moved.tau[:, 0], atol=1e-4)  # tau_1 reads the image
 
@@ -147,7 +146,7 @@ def test_codes_committed_in_one_pass_are_block_causal():
 
     def committed(c):
         with torch.no_grad():
-            context = model.encode_prefix(*inputs)
+            context = model.encode_prefix(inputs)
             model.commit_codes(context, c)
         return context
 
@@ -202,7 +201,7 @@ def test_teacher_exists_only_once_the_policy_trains():
     policy.predict_action_chunk(tiny_batch(policy.config))
     assert policy.teacher is None  # inference never builds it
     policy(tiny_batch(policy.config))
-    student, teacher = policy.model.state_dict(), policy.teacher.state_dict()
+    student, teacher = policy.model.state_dict(), policy.teacher.network.state_dict()
     assert student.keys() == teacher.keys() and all(torch.equal(student[k], teacher[k]) for k in student)
     assert all(not p.requires_grad for p in policy.teacher.parameters())
 
@@ -244,8 +243,8 @@ def _keys(policy):
             (
                 "model.thoughts.encoder.",
                 "model.thoughts.decoder.",
-                "teacher.thoughts.encoder.",
-                "teacher.thoughts.decoder.",
+                "teacher.network.thoughts.encoder.",
+                "teacher.network.thoughts.decoder.",
             ),
             {"wae_rec", "mmd"},
         ),
@@ -384,7 +383,7 @@ def test_gradient_checkpointing_covers_every_gemma_pass_with_identical_loss_and_
     results = []
     for policy in (plain, checkpointed):
         policy.train()
-        policy._ensure_teacher()
+        policy.ensure_teacher()
         loss, saved = _backward_saving(policy, batch)
         grads = {n: p.grad for n, p in policy.model.named_parameters() if p.grad is not None}
         results.append((loss, grads, saved))
@@ -452,9 +451,9 @@ def test_teacher_commits_all_codes_in_one_pass_as_if_one_by_one():
     inputs = model_inputs(policy, tiny_batch(policy.config))
     codes, x_t, time = torch.randn(2, 3, 128), torch.randn(2, 16, 32), torch.full((2,), 0.4)
     with torch.no_grad():
-        together = model.encode_prefix(*inputs)
+        together = model.encode_prefix(inputs)
         model.commit_codes(together, codes)
-        one_by_one = model.encode_prefix(*inputs)
+        one_by_one = model.encode_prefix(inputs)
         for i in range(3):
             model.commit_codes(one_by_one, codes[:, i : i + 1])
         assert torch.equal(together.pad, one_by_one.pad)
@@ -548,19 +547,19 @@ def test_the_teacher_reuses_the_students_prefix_exactly_when_its_vlm_is_the_stud
     ):
         policy = make_policy(**overrides)
         policy.train()
-        policy._ensure_teacher()
-        assert policy._teacher_shares_prefix is shares, overrides
+        policy.ensure_teacher()
+        assert policy.teacher.shares_prefix is shares, overrides
     policy = make_policy(train_expert_only=True, latent_dim=24)
     policy.train()
-    teacher = policy._ensure_teacher()
+    teacher = policy.ensure_teacher()
     batch, stream = tiny_batch(policy.config), policy.rng_state.clone()
     vision_calls = []
-    teacher.paligemma_with_expert.paligemma.model.vision_tower.register_forward_hook(
+    teacher.network.paligemma_with_expert.paligemma.model.vision_tower.register_forward_hook(
         lambda *_: vision_calls.append(1)
     )
     results = []
     for reuse in (True, False):
-        policy._teacher_shares_prefix = reuse
+        policy.teacher.shares_prefix = reuse
         policy.rng_state.copy_(stream)  # the same noise, time and prior both times
         policy.zero_grad(set_to_none=True)
         vision_calls.clear()
@@ -589,11 +588,11 @@ def test_every_tensor_a_pass_makes_is_on_the_device_of_its_inputs():
     inputs = model_inputs(policy, batch)
     x_t, time = torch.randn(2, 16, 32, device="meta"), torch.rand(2, device="meta")
     slots = config.num_thought_slots
-    velocity, thoughts, context = policy.model(*inputs, x_t, time, slots)
+    velocity, thoughts, context = policy.model(inputs, x_t, time, slots)
     assert velocity.device.type == thoughts.code.device.type == context.pad.device.type == "meta"
     assert velocity.shape == (2, 16, 32) and thoughts.code.shape == (2, slots, config.latent_dim)
-    teacher = policy._ensure_teacher()
+    teacher = policy.ensure_teacher()
     for prefix in (None, context):
-        assert teacher.act_from_codes(*inputs, thoughts.code, x_t, time, prefix).device.type == "meta"
-    actions, _ = policy.model.sample_actions(*inputs, noise=x_t, num_slots=slots)
+        assert teacher.network.act_from_codes(inputs, thoughts.code, x_t, time, prefix).device.type == "meta"
+    actions, _ = policy.model.sample_actions(inputs, noise=x_t, num_slots=slots)
     assert actions.device.type == "meta" and actions.shape == (2, 16, 32)

@@ -63,7 +63,7 @@ def test_lora_trains_the_adapter_and_the_thought_interface_over_a_frozen_base(tm
 
 def test_the_teacher_shares_the_frozen_base_and_is_the_ema_of_the_adapter(tmp_path):
     policy = lora_policy(tmp_path, steps=3)
-    student, teacher = dict(policy.model.named_parameters()), dict(policy.teacher.named_parameters())
+    student, teacher = dict(policy.model.named_parameters()), dict(policy.teacher.network.named_parameters())
     assert student.keys() == teacher.keys()
     shared = [n for n, p in student.items() if not p.requires_grad]
     assert all(teacher[n] is student[n] for n in shared)
@@ -94,8 +94,8 @@ def test_adapter_checkpoint_round_trips_actions_step_and_teacher(tmp_path):
     assert loaded.wrap_with_peft(peft_cli_overrides=LORA) is loaded  # resume keeps the loaded adapter
     loaded.train()
     loaded(batch)
-    for name, (target, _) in policy._ema.pairs.items():
-        assert torch.equal(target, loaded._ema.pairs[name][0]), name
+    for name, (target, _) in policy.teacher.ema.pairs.items():
+        assert torch.equal(target, loaded.teacher.ema.pairs[name][0]), name
     with pytest.raises(
         ValueError,
         match=r"already holds a LORA adapter that differs from the --peft flags in \{'r': \(4, 8\)\}",
@@ -113,7 +113,7 @@ def test_a_new_adapter_on_a_cr_checkpoint_starts_its_teacher_as_the_student(tmp_
     )
     policy.wrap_with_peft(peft_cli_overrides=LORA).train()
     policy(tiny_batch(policy.config))  # the first forward builds the teacher (it crashed here before)
-    for name, (target, source) in policy._ema.pairs.items():
+    for name, (target, source) in policy.teacher.ema.pairs.items():
         assert torch.equal(target, source), name
 
 
@@ -155,7 +155,7 @@ def test_bfloat16_base_keeps_float32_adapters_and_bf16_frozen_weights(tmp_path):
     assert dtypes["paligemma_with_expert.gemma_expert.model.layers.0.self_attn.q_proj.base_layer.weight"] == (
         torch.bfloat16
     )
-    assert not policy._ema.residuals  # float32 adapters: the fused lerp, no bfloat16 residuals
+    assert not policy.teacher.ema.residuals  # float32 adapters: the fused lerp, no bfloat16 residuals
 
 
 def test_hub_folder_of_a_lora_run_is_the_adapter_and_buffers_without_teacher(tmp_path):

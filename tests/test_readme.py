@@ -1,6 +1,7 @@
 """README names only what exists: each code name in "Where the paper is in the code" is defined in
-the package, each field of the configuration table is a `CRConfig` field, each file it names is
-in the repository."""
+the package, each field of the configuration table is a `CRConfig` field, each `Class.member` of
+the package that README or benchmarks/README.md cites is defined, and each Python file they
+name is in the repository."""
 
 import dataclasses
 import re
@@ -40,13 +41,17 @@ def defined_names() -> set[str]:
     return names
 
 
-def test_every_code_name_readme_maps_an_equation_to_exists():
-    names = defined_names()
-    files = {
+def repository_files() -> set[str]:
+    return {
         path.relative_to(ROOT).as_posix()
         for top in ROOT.iterdir() if not top.name.startswith(".")  # not the venvs, not .git
         for path in (top, *top.rglob("*"))
     }  # fmt: skip
+
+
+def test_every_code_name_readme_maps_an_equation_to_exists():
+    names = defined_names()
+    files = repository_files()
     rows = table("## Where the paper is in the code")
     assert len(rows) > 10
     missing = []
@@ -66,3 +71,36 @@ def test_every_field_of_the_configuration_table_is_a_crconfig_field():
     assert len(rows) > 15
     named = [name for first, *_ in rows for name in cited(first)]
     assert [name for name in named if name not in fields] == []
+
+
+def test_every_class_or_module_member_the_readmes_cite_exists():
+    """`Class.member` of a package class and `module.name` of a package module (defined there, not
+    imported)."""
+    names = defined_names()
+    classes = {name for name in names if "." not in name and name[0].isupper()}
+    modules = {path.stem: path for path in (ROOT / "lerobot_policy_cr").rglob("*.py")}
+    text = README + (ROOT / "benchmarks" / "README.md").read_text()
+    extensions = ("py", "json", "jsonl", "md", "safetensors", "png")  # file names, not members
+    cited_members = {(c, m) for c, m in re.findall(r"`(\w+)\.(\w+)`", text) if m not in extensions}
+    missing = [f"{c}.{m}" for c, m in cited_members if c in classes and f"{c}.{m}" not in names]
+    for module, name in cited_members:
+        if module in modules and module not in classes:
+            if not re.search(rf"^(?:def|class) {name}\b|^{name} = ", modules[module].read_text(), re.M):
+                missing.append(f"{module}.{name}")
+    assert len([c for c, _ in cited_members if c in classes or c in modules]) > 10
+    assert sorted(missing) == []
+
+
+def test_every_python_file_the_readmes_name_exists():
+    files = repository_files()
+    cited_files = set()
+    for readme in (README, (ROOT / "benchmarks" / "README.md").read_text()):
+        cited_files |= set(re.findall(r"(?<![\w/.])((?:[\w-]+/)*[\w-]+\.py)\b", readme))
+    assert len(cited_files) > 10
+    missing = [
+        name
+        for name in cited_files
+        if not {name, f"lerobot_policy_cr/{name}", f"tests/{name}", f"benchmarks/{name}", f"examples/{name}"}
+        & files
+    ]
+    assert sorted(missing) == []

@@ -24,7 +24,7 @@ def test_the_teachers_error_from_the_students_own_z_is_l_verify():
     its training pass computes for the same eps and t."""
     policy = CRPolicy(tiny_config()).eval()
     batch = tiny_batch(policy.config, batch_size=3)
-    policy._ensure_teacher()
+    policy.ensure_teacher()
     with torch.no_grad():  # a teacher that differs from the student, so L_verify differs from L_fm
         for parameter in policy.teacher.parameters():
             parameter.add_(0.05 * torch.randn_like(parameter))
@@ -60,7 +60,7 @@ def test_without_thoughts_or_with_one_sample_it_says_why():
 def test_the_student_consumes_with_its_own_weights_and_a_teacherless_policy_says_so():
     policy = CRPolicy(tiny_config()).eval()
     batch = tiny_batch(policy.config, batch_size=3)
-    policy._ensure_teacher()
+    policy.ensure_teacher()
     with torch.no_grad():  # a teacher that differs from the student
         for parameter in policy.teacher.parameters():
             parameter.add_(0.05 * torch.randn_like(parameter))
@@ -72,11 +72,10 @@ def test_the_student_consumes_with_its_own_weights_and_a_teacherless_policy_says
         actions = policy.prepare_action(batch)
         noise = policy.model.sample_noise(actions.shape, "cpu")
         time = policy.model.sample_time(actions.shape[0], "cpu")
-    images, img_masks = policy._preprocess_images(batch)
-    tokens, masks = policy._language(batch)
+    observation = policy.observation(batch)
     x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * actions
     with torch.no_grad():
-        velocity, _, _ = policy.model(images, img_masks, tokens, masks, x_t, time, policy.active_thought_slots)
+        velocity, _, _ = policy.model(observation, x_t, time, policy.active_thought_slots)
     u_t = (noise - actions)[..., : policy.config.output_features["action"].shape[0]]
     expected = (velocity[..., : u_t.shape[-1]] - u_t).pow(2).mean()
     assert by_student["student"] == pytest.approx(expected.item(), rel=1e-5)

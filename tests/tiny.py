@@ -10,6 +10,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_policy_cr import CRConfig
+from lerobot_policy_cr.modeling_cr import Observation
 
 IMAGE = 32
 STATE_DIM = 4
@@ -50,13 +51,11 @@ def tiny_batch(config: CRConfig, batch_size: int = 2, seed: int = 0) -> dict:
     }
 
 
-def model_inputs(policy, batch):
+def model_inputs(policy, batch) -> Observation:
+    """`policy.observation(batch)` without its vocabulary check (which reads a token: not on meta)."""
     images, img_masks = policy._preprocess_images(batch)
-    return (
-        images,
-        img_masks,
-        batch["observation.language.tokens"],
-        batch["observation.language.attention_mask"],
+    return Observation(
+        images, img_masks, batch["observation.language.tokens"], batch["observation.language.attention_mask"]
     )
 
 
@@ -156,7 +155,9 @@ def save_checkpoint(
         config = tiny_config(**settings, pretrained_path=str(base))
         policy = CRPolicy.from_pretrained(base, config=config).wrap_with_peft(peft_cli_overrides={"r": 4})
     if nan_actions or action_bias is not None:
-        torch.nn.init.constant_(policy.model.action_out_proj.bias, float("nan") if nan_actions else action_bias)
+        torch.nn.init.constant_(
+            policy.model.action_out_proj.bias, float("nan") if nan_actions else action_bias
+        )
     policy.save_pretrained(directory)
     quantiles = {"q01": torch.full((2,), low), "q99": torch.full((2,), high)}
     wide = {"min": torch.full((2,), 10 * low), "max": torch.full((2,), 10 * high)}
