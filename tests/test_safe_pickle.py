@@ -509,3 +509,141 @@ def test_what_follows_or_breaks_a_pickle_is_refused_in_exact_words():
     with pytest.raises(safe_pickle.Refused) as refusal:
         safe_pickle.decode(data[:-1])  # no STOP: genops runs out of bytes
     assert str(refusal.value) == "a malformed pickle (ValueError)"
+
+
+DTYPE = "a numpy dtype other than bool, int, uint or float as numpy writes one: "
+RECONSTRUCT = "a numpy array not as numpy pickles one (_reconstruct, then its state): "
+FROMBUFFER = "a numpy array not as numpy pickles one (_frombuffer(data, dtype, shape, order)): "
+SCALAR = "a numpy scalar not as numpy pickles one (scalar(dtype, bytes)): "
+SHARE = ": real messages share only atoms, globals, dtypes and tuples of atoms"
+FRONT = crafted.global_("numpy._core.numeric", "_frombuffer")
+RULES = {
+    # dtype_of: numpy's dtype(code, False, True), BUILD (3, order, None, None, None, -1, -1, 0)
+    "dtype NEWOBJ": (crafted.dtype(op=pickle.NEWOBJ), DTYPE + "made by NEWOBJ"),
+    "dtype two args": (crafted.dtype(tup(s("u1"), F)), DTYPE + "dtype of 2 arguments, not (code, False, True)"),
+    "dtype code not str": (crafted.dtype(tup(i(1), F, T)), DTYPE + "its code is a int"),
+    "dtype object": (crafted.dtype(tup(s("O8"), F, T)), DTYPE + "its code is none of b1 f2 f4 f8 i1 i2 i4 i8 u1 u2 u4 u8"),
+    "dtype align True": (crafted.dtype(tup(s("u1"), T, T)), DTYPE + "its second argument (align) is not False"),
+    "dtype align 0": (crafted.dtype(tup(s("u1"), i(0), T)), DTYPE + "its second argument (align) is not False"),
+    "dtype copy False": (crafted.dtype(tup(s("u1"), F, F)), DTYPE + "its third argument (copy) is not True"),
+    "dtype copy 1": (crafted.dtype(tup(s("u1"), F, i(1))), DTYPE + "its third argument (copy) is not True"),
+    "dtype unbuilt": (crafted.scalar(tup(crafted.global_("numpy", "dtype") + BAD_ARGS + pickle.REDUCE, b(b"\x07"))), DTYPE + "no BUILD gave it its state"),
+    "dtype list state": (crafted.dtype(BAD_ARGS, pickle.EMPTY_LIST), DTYPE + "its state is a list of 0, not of 8"),
+    "dtype 7-state": (crafted.dtype(BAD_ARGS, tup(i(3), s("|"), N, N, N, i(-1), i(-1))), DTYPE + "its state is a tuple of 7, not of 8"),
+    "dtype order !": (crafted.dtype(BAD_ARGS, dtype_state("!")), DTYPE + "its byte order is none of <>|="),
+    "dtype order <>": (crafted.dtype(BAD_ARGS, dtype_state("<>")), DTYPE + "its byte order is none of <>|="),
+    "dtype order int": (crafted.dtype(BAD_ARGS, tup(i(3), i(0), N, N, N, i(-1), i(-1), i(0))), DTYPE + "its byte order is none of <>|="),
+    "dtype version 4": (crafted.dtype(BAD_ARGS, tup(i(4), s("|"), N, N, N, i(-1), i(-1), i(0))), DTYPE + "its state's version is not 3"),
+    "dtype version True": (crafted.dtype(BAD_ARGS, tup(T, s("|"), N, N, N, i(-1), i(-1), i(0))), DTYPE + "its state's version is not 3"),
+    "dtype subarray": (crafted.dtype(BAD_ARGS, dtype_state("|", s("x"), N, N, i(-1), i(-1), i(0))), DTYPE + "its state's subarray is not None"),
+    "dtype names": (crafted.dtype(BAD_ARGS, dtype_state("|", N, s("x"), N, i(-1), i(-1), i(0))), DTYPE + "its state's names is not None"),
+    "dtype fields": (crafted.dtype(BAD_ARGS, dtype_state("|", N, N, s("x"), i(-1), i(-1), i(0))), DTYPE + "its state's fields is not None"),
+    "dtype item size": (crafted.dtype(BAD_ARGS, dtype_state("|", N, N, N, i(2), i(-1), i(0))), DTYPE + "its state's item size is not -1"),
+    "dtype alignment": (crafted.dtype(BAD_ARGS, dtype_state("|", N, N, N, i(-1), i(2), i(0))), DTYPE + "its state's alignment is not -1"),
+    "dtype flags": (crafted.dtype(BAD_ARGS, dtype_state("|", N, N, N, i(-1), i(-1), i(63))), DTYPE + "its state's flags is not 0"),
+    "dtype a str": (crafted.scalar(tup(s("u1"), b(b"\x07"))), "a str of 2 where a numpy dtype belongs"),
+    "dtype a scalar": (crafted.scalar(tup(crafted.scalar(), b(b"\x07"))), "a Call where a numpy dtype belongs"),
+    # array_from: a shape of at most 8 sizes, and exactly its bytes
+    "shape a list": (crafted.array(shape=pickle.EMPTY_LIST + pickle.MARK + i(6) + pickle.APPENDS), "an array shape that is a list of 1: not a tuple"),
+    "shape 9 dims": (crafted.array(shape=tup(*[i(1)] * 9), raw=b(b"\x05")), "an array shape that is a tuple of 9: over 8 dimensions"),
+    "shape bool size": (crafted.array(shape=tup(T, i(6))), "an array shape that is a tuple of 2: a size that is not an int"),
+    "shape float size": (crafted.array(shape=tup(pickle.BINFLOAT + bytes(8), i(6))), "an array shape that is a tuple of 2: a size that is not an int"),
+    "shape negative size": (crafted.array(shape=tup(i(6), i(-1))), "an array shape that is a tuple of 2: a negative size"),
+    "data a str": (crafted.array(raw=s("abcdef")), "an array not from bytes: its data is a str of 6"),
+    "data short": (crafted.array(raw=b(bytes(5))), "an array whose shape claims 6 items of 1 bytes: its data is a bytes of 5"),
+    "data long f4": (crafted.array(dtype_=f4("<"), raw=b(bytes(25))), "an array whose shape claims 6 items of 4 bytes: its data is a bytes of 25"),
+    # reconstructed_array: _reconstruct(ndarray, (0,), b'b'), BUILD (1, shape, dtype, fortran, bytes)
+    "reconstruct NEWOBJ": (crafted.array(op=pickle.NEWOBJ), RECONSTRUCT + "made by NEWOBJ"),
+    "reconstruct two args": (crafted.array(args=tup(crafted.global_("numpy", "ndarray"), i(0) + pickle.TUPLE1)), RECONSTRUCT + "_reconstruct of 2 arguments, not 3"),
+    "reconstruct of dtype": (crafted.array(args=tup(crafted.global_("numpy", "dtype"), i(0) + pickle.TUPLE1, b(b"b"))), RECONSTRUCT + "its first argument is not numpy.ndarray"),
+    "reconstruct of a str": (crafted.array(args=tup(s("x"), i(0) + pickle.TUPLE1, b(b"b"))), RECONSTRUCT + "its first argument is not numpy.ndarray"),
+    "reconstruct shape (1,)": (crafted.array(args=tup(crafted.global_("numpy", "ndarray"), i(1) + pickle.TUPLE1, b(b"b"))), RECONSTRUCT + "its second argument (shape) is not (0,)"),
+    "reconstruct tag c": (crafted.array(args=tup(crafted.global_("numpy", "ndarray"), i(0) + pickle.TUPLE1, b(b"c"))), RECONSTRUCT + "its third argument (dtype) is not b'b'"),
+    "reconstruct unbuilt": (crafted.global_("numpy._core.multiarray", "_reconstruct") + crafted.ARRAY_ARGS + pickle.REDUCE, RECONSTRUCT + "no BUILD gave it its state"),
+    "reconstruct 4-state": (crafted.global_("numpy._core.multiarray", "_reconstruct") + crafted.ARRAY_ARGS + pickle.REDUCE + tup(i(1), tup(i(6)), crafted.dtype(), F) + pickle.BUILD, RECONSTRUCT + "its state is a tuple of 4, not of 5"),
+    "reconstruct dict state": (crafted.global_("numpy._core.multiarray", "_reconstruct") + crafted.ARRAY_ARGS + pickle.REDUCE + pickle.EMPTY_DICT + pickle.BUILD, RECONSTRUCT + "its state is a dict of 0, not of 5"),
+    "reconstruct version 2": (crafted.array(version=i(2)), RECONSTRUCT + "its state's version is not 1"),
+    "reconstruct fortran int": (crafted.array(fortran=i(0)), RECONSTRUCT + "its state's fortran flag is a int, not a bool"),
+    # buffer_array: _frombuffer(bytes, dtype, shape, order)
+    "frombuffer NEWOBJ": (FRONT + tup(b(bytes(6)), crafted.dtype(), tup(i(6)), s("C")) + pickle.NEWOBJ, FROMBUFFER + "made by NEWOBJ"),
+    "frombuffer built": (crafted.buffer_array(after=N + pickle.BUILD), FROMBUFFER + "given a state by BUILD"),
+    "frombuffer 5 args": (crafted.buffer_array(extra=N), FROMBUFFER + "5 arguments, not 4"),
+    "frombuffer 3 args": (FRONT + tup(b(bytes(6)), crafted.dtype(), tup(i(6))) + pickle.REDUCE, FROMBUFFER + "3 arguments, not 4"),
+    "frombuffer order X": (crafted.buffer_array(order=s("X")), FROMBUFFER + "its order is neither 'C' nor 'F'"),
+    "frombuffer order int": (crafted.buffer_array(order=i(0)), FROMBUFFER + "its order is neither 'C' nor 'F'"),
+    "frombuffer short": (crafted.buffer_array(raw=b(bytes(5))), "an array whose shape claims 6 items of 1 bytes: its data is a bytes of 5"),
+    # numpy_scalar: scalar(dtype, bytes of one item)
+    "scalar NEWOBJ": (crafted.scalar(op=pickle.NEWOBJ), SCALAR + "made by NEWOBJ"),
+    "scalar built": (crafted.scalar(after=N + pickle.BUILD), SCALAR + "given a state by BUILD"),
+    "scalar 3 args": (crafted.scalar(tup(crafted.dtype(), b(b"\x07"), N)), SCALAR + "3 arguments, not 2"),
+    "scalar 1 arg": (crafted.scalar(tup(crafted.dtype())), SCALAR + "1 arguments, not 2"),
+    "scalar str data": (crafted.scalar(tup(crafted.dtype(), s("x"))), "a numpy scalar whose data is a str of 1: not bytes"),
+    "scalar 2 bytes": (crafted.scalar(tup(crafted.dtype(), b(b"\x07\x07"))), "a numpy scalar of 1 bytes whose data is a bytes of 2: not one item's bytes"),
+    "scalar f4 of 1 byte": (crafted.scalar(tup(f4("<"), b(b"\x07"))), "a numpy scalar of 4 bytes whose data is a bytes of 1: not one item's bytes"),
+    "ndarray called": (crafted.global_("numpy", "ndarray") + tup(tup(i(2))) + pickle.REDUCE, "numpy.ndarray called: arrays are rebuilt only as numpy pickles them"),
+    # building
+    "bytes value": (b(b"xy"), "a bytes of 2 outside an array: no message field is bytes"),
+    "bare global": (crafted.global_("numpy", "dtype"), "a bare global where a value belongs"),
+    "numpy cannot shape": (crafted.array(shape=tup(long(2**62), long(2**62), i(0)), raw=b(b"")), "a value numpy or the message type refused (ValueError)"),
+    # the stack machine
+    "APPEND on a dict": (pickle.EMPTY_DICT + N + pickle.APPEND, "APPEND(S) on a dict of 0: only onto a list"),
+    "SETITEM on a list": (pickle.EMPTY_LIST + s("k") + N + pickle.SETITEM, "SETITEM(S) on a list of 0: only onto a dict"),
+    "SETITEMS of three": (pickle.EMPTY_DICT + pickle.MARK + s("k") + N + s("j") + pickle.SETITEMS, "SETITEM(S) on a dict of 0 of 3 items: not key-value pairs"),
+    "int key": (pickle.EMPTY_DICT + i(1) + N + pickle.SETITEM, "a dict key that is a int: keys are str in every message"),
+    "key repeated": (pickle.EMPTY_DICT + pickle.MARK + s("kk") + N + s("kk") + N + pickle.SETITEMS, "a dict key repeated (2 characters)"),
+    "global of an int module": (i(1) + s("x") + pickle.STACK_GLOBAL, "STACK_GLOBAL of names that are not str: its module is a int"),
+    "global of an int name": (s("numpy") + i(1) + pickle.STACK_GLOBAL, "STACK_GLOBAL of names that are not str: its name is a int"),
+    "REDUCE of a str": (s("x") + pickle.EMPTY_TUPLE + pickle.REDUCE, "REDUCE of a str of 1: only of an allowed global"),
+    "NEWOBJ of a list": (pickle.EMPTY_LIST + pickle.EMPTY_TUPLE + pickle.NEWOBJ, "NEWOBJ of a list of 0: only of an allowed global"),
+    "REDUCE on a list": (crafted.global_("numpy", "dtype") + pickle.EMPTY_LIST + pickle.REDUCE, "REDUCE of a Global on a list of 0: its arguments are a tuple"),
+    "BUILD on a dict": (pickle.EMPTY_DICT + N + pickle.BUILD, "BUILD on a dict of 0: only on the object just constructed"),
+    "BUILD twice": (crafted.dtype() + N + pickle.BUILD, "BUILD on a Call already built: only once"),
+    "memo of a dict": (tup(pickle.EMPTY_DICT + pickle.MEMOIZE, crafted.get(0)), "a memo reference to a dict of 0" + SHARE),
+    "memo of a scalar": (tup(crafted.scalar() + pickle.MEMOIZE, crafted.get(0)), "a memo reference to a Call" + SHARE),
+    "memo never stored": (crafted.get(3), "a memo reference to an entry the stream never stored"),
+    "nested too deep": (pickle.EMPTY_LIST * 9 + pickle.APPEND * 8, "values nested deeper than 10: real messages nest at most 7 deep"),
+    "int over 64 bits": (pickle.LONG1 + bytes([9]) + (2**63).to_bytes(9, "little", signed=True), "an integer over 64 bits"),
+    "DUP opcode": (N + pickle.DUP + pickle.TUPLE2, "the opcode DUP: not one LeRobot's robot client sends"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", list(RULES))
+def test_each_refusal_names_the_one_rule_it_breaks(name):
+    """A breach of one rule of a builder or of the decoder, alone inside an otherwise genuine
+    observation, is refused in words that name that rule (and the type or size, never the value)."""
+    value, refusal = RULES[name]
+    with pytest.raises(safe_pickle.Refused) as error:
+        decoded_front(value)
+    assert str(error.value) == refusal
+
+
+MESSAGE = "a TimedObservation not as pickle writes one (NEWOBJ, then BUILD with its fields): "
+WHOLE_RULES = {
+    "REDUCE": (MESSAGE_BREACHES["REDUCE"], MESSAGE + "made by REDUCE"),
+    "NEWOBJ args": (MESSAGE_BREACHES["NEWOBJ args"], MESSAGE + "NEWOBJ on 1 arguments, not none"),
+    "unbuilt": (MESSAGE_BREACHES["unbuilt"], MESSAGE + "no BUILD gave it its fields"),
+    "tuple state": (MESSAGE_BREACHES["tuple state"], MESSAGE + "its state is a tuple of 2, not a dict"),
+    "field missing": (MESSAGE_BREACHES["field missing"], MESSAGE + "its state lacks must_go"),
+    "fields missing": (crafted.message(crafted.instance(crafted.HELPERS, "TimedObservation", crafted.fields(timestamp=N, timestep=N))), MESSAGE + "its state lacks must_go, observation"),
+    "field added": (MESSAGE_BREACHES["field added"], MESSAGE + "its state has 1 keys besides them"),
+    "protocol 3": (pickle.dumps(None, protocol=3), "pickle protocol 3: LeRobot's client sends protocol 4 or 5"),
+    "no MARK": (b"\x80\x04" + pickle.TUPLE + b".", "an opcode needs a MARK the stream did not set"),
+    "TUPLE2 of one": (b"\x80\x04N" + pickle.TUPLE2 + b".", "an opcode needs more values than the stream pushed"),
+    "APPEND on nothing": (b"\x80\x04(N" + pickle.APPEND + b"t.", "an opcode needs a value the stream did not push"),
+    "memo store of nothing": (b"\x80\x04" + pickle.MEMOIZE + b"N.", "a memo store of nothing"),
+    "two values": (b"\x80\x04NN.", "a pickle that leaves other than one value: 2 values"),
+    "open MARK": (b"\x80\x04(N.", "a pickle that leaves other than one value: a MARK it never closed"),
+    "too many opcodes": (b"\x80\x04" + pickle.MARK + N * safe_pickle.MAX_OPCODES + pickle.TUPLE + b".", "over 10000 opcodes: real messages have a few hundred"),
+    "a list": (pickle.dumps([1, 2]), "expected a pickled TimedObservation, got a list of 2"),
+    "a global outside the list": (crafted.message(crafted.global_("os", "system")), "refused the global os.system: not a type LeRobot's robot client sends"),
+    "a global of odd characters": (crafted.message(crafted.global_("os", "sys tem")), "refused the global a global named in 10 characters: not a type LeRobot's robot client sends"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", list(WHOLE_RULES))
+def test_each_refusal_of_a_whole_message_names_the_one_rule_it_breaks(name):
+    data, refusal = WHOLE_RULES[name]
+    with pytest.raises(safe_pickle.Refused) as error:
+        safe_pickle.loads(data, TimedObservation)
+    assert str(error.value) == refusal
+
