@@ -30,7 +30,7 @@ setup: $(BIN)/.installed
 setup-libero: $(LIBERO_BIN)/.installed
 
 demo: setup
-	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python examples/metaworld_main.py --out outputs/metaworld
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python -m examples.metaworld_main --out outputs/metaworld
 
 test: setup test-libero
 	$(BIN)/python -m pytest -q

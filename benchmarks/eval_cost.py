@@ -8,13 +8,13 @@ registration), env construction and the first reset. This script times each part
 process, one core, and prints the sum beside a real lerobot-eval of the same cell, so that what
 is neither env physics nor the policy shows as the difference.
 
-    MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/eval_cost.py <checkpoint> [--episodes 20] [--real]
+    MUJOCO_GL=egl OMP_NUM_THREADS=1 python -m benchmarks.eval_cost <checkpoint> [--episodes 20] [--real]
 """
 
 import argparse
 import json
 import math
-import os
+import shutil
 import subprocess
 import sys
 import time
@@ -23,10 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "examples"))
-
-from metaworld_main import TASKS, eval_flags  # noqa: E402
+from benchmarks.grid import evaluate, set_up_environment
+from benchmarks.metaworld import TASKS, eval_flags
 
 
 def import_seconds() -> float:
@@ -93,7 +91,7 @@ def main():
     parser.add_argument("--episodes", type=int, default=20, help="per task; also the env batch")
     parser.add_argument("--real", action="store_true", help="also run the cell's lerobot-eval and time it")
     args = parser.parse_args()
-    os.environ.setdefault("MUJOCO_GL", "egl")
+    set_up_environment(render_threads=None)  # the cell's cost under the caller's LP_NUM_THREADS
     tasks = TASKS.split(",")
     batch, limit = args.episodes, 150
     config = json.loads((args.checkpoint / "config.json").read_text())
@@ -109,13 +107,11 @@ def main():
     report = {"checkpoint": str(args.checkpoint), "episodes_per_task": batch, "env_step_ms": step_ms, **parts}
     if args.real:
         out = Path("outputs/eval_cost")
-        start = time.time()
-        flags = eval_flags(args.checkpoint, out, TASKS, "none", batch, batch)
-        subprocess.run([str(Path(sys.executable).with_name("lerobot-eval")), *flags], check=True)
-        report["lerobot_eval_s"] = time.time() - start
-        report["lerobot_eval_rollout_s"] = json.loads((out / "eval_info.json").read_text())["overall"][
-            "eval_s"
-        ]
+        shutil.rmtree(out, ignore_errors=True)  # timed afresh, never read back
+        info, report["lerobot_eval_s"] = evaluate(
+            out, eval_flags(args.checkpoint, out, TASKS, "none", batch, batch)
+        )
+        report["lerobot_eval_rollout_s"] = info["overall"]["eval_s"]
     print(json.dumps(report, indent=1))
 
 

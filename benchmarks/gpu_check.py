@@ -1,7 +1,7 @@
 """The GPU check: CR against π0.5 at π0.5 size in bfloat16 on one CUDA card, in ~8 minutes.
 
-    python benchmarks/gpu_check.py                                 # π0.5 size, cuda (one 80 GB card)
-    python benchmarks/gpu_check.py --size tiny --device cpu        # what the test suite runs
+    python -m benchmarks.gpu_check                                 # π0.5 size, cuda (one 80 GB card)
+    python -m benchmarks.gpu_check --size tiny --device cpu        # what the test suite runs
 
 Random init (nothing downloaded: π0.5's architecture, random tokens and images), 3 cameras. Each
 part appends to --output (JSON) as soon as it is measured, so a run stopped by its budget keeps
@@ -30,9 +30,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from benchmark_cr import _sync
-from memory_cr import (
+from benchmarks.cost_cr import _sync
+from benchmarks.memory_cr import (
     INFERENCE,
     MODELS,
     RECIPES,
@@ -155,7 +154,7 @@ def main():
         )
     output = Path(args.output)
     card = torch.cuda.get_device_name() if args.device == "cuda" else "cpu"
-    report = {"command": " ".join(["python benchmarks/gpu_check.py", *sys.argv[1:]]), "device": card,
+    report = {"command": " ".join(["python -m benchmarks.gpu_check", *sys.argv[1:]]), "device": card,
               "size": args.size, "torch": torch.__version__, "training": {}, "inference": {}}  # fmt: skip
     torch.manual_seed(0)
     for recipe in RECIPES:

@@ -1,7 +1,7 @@
 """Peak memory of one training step and of one inference call, CR against LeRobot's π0.5 at the
 same dims, counted exactly.
 
-    python benchmarks/memory_cr.py            # bench (real tensors) + π0.5 size (estimated), ~10 min on 2 cores
+    python -m benchmarks.memory_cr            # bench (real tensors) + π0.5 size (estimated), ~10 min on 2 cores
 
 A step is what lerobot-train runs: forward, backward, gradient clipping, AdamW (foreach, as on
 a GPU), zero_grad and CR's `update()` (the EMA teacher), after one warm-up step so that the
@@ -28,22 +28,19 @@ import argparse
 import functools
 import json
 import math
-import sys
 import weakref
 from pathlib import Path
 
 import torch
+from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+from peft import LoraConfig
+from torch.nn.functional import pad
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_map_only
 from torch.utils.weak import WeakIdKeyDictionary
 
-sys.path.insert(0, str(Path(__file__).parent))
-from benchmark_cr import CRRunner, Pi05Baseline, cr_config, make_batch
-from render_ablations import write_section
-from lerobot.policies.pi05.modeling_pi05 import PI05Policy
-from peft import LoraConfig
-from torch.nn.functional import pad
-
+from benchmarks.cost_cr import CRRunner, Pi05Baseline, cr_config, make_batch
+from benchmarks.grid import write_section
 from lerobot_policy_cr.adapters import add_adapter, default_targets
 from lerobot_policy_cr.modeling_cr import CRModel
 
@@ -255,7 +252,7 @@ def main():
     print(report["text"])
     output.write_text(
         json.dumps(
-            {"command": "python benchmarks/memory_cr.py", "rows": list(rows.values()), **report}, indent=2
+            {"command": "python -m benchmarks.memory_cr", "rows": list(rows.values()), **report}, indent=2
         )
     )
     write_section(Path(__file__).with_name("README.md"), "memory", report["table_markdown"])

@@ -1,6 +1,6 @@
 """Does the action expert read the latent codes? A fast probe on the main job's Meta-World setting.
 
-Trains the main job's tiny CR in-process (its lerobot-train flags, `examples/metaworld_main.py`,
+Trains the main job's tiny CR in-process (its lerobot-train flags, `benchmarks/metaworld.py`,
 parsed into LeRobot's TrainPipelineConfig; LeRobot's dataset, processors, optimizer and
 scheduler) and prints, every --every steps:
 - the student's and the teacher's flow-matching error on held-out expert episodes acting from
@@ -14,7 +14,7 @@ scheduler) and prints, every --every steps:
   and tau_hat across the batch, and R^2 = 1 - E||tau - tau_hat||^2 / E||tau - mean_batch(tau)||^2
   (R^2 <= 0: tau_hat carries no more about the sample than the batch mean of tau).
 
-    MUJOCO_GL=egl python benchmarks/probe_reasoning.py [--steps 300 --every 100] \\
+    MUJOCO_GL=egl python -m benchmarks.probe_reasoning [--steps 300 --every 100] \\
         [--hypothesis clip_per_term] \\
         [-- --policy.wae_trains_thoughts=true ...]     # flags after -- override the training flags
 
@@ -22,18 +22,15 @@ scheduler) and prints, every --every steps:
 """
 
 import argparse
-import os
-import sys
 from itertools import cycle
 from pathlib import Path
 
 import draccus
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from metaworld_main import TASKS, train_flags
-
-HELD_OUT_SEED = 100_000  # as the ablation grid: other seeds than the training data's
+from benchmarks.grid import set_up_environment
+from benchmarks.grid_from_scratch import HELD_OUT_SEED  # other seeds than the training data's
+from benchmarks.metaworld import TASKS, train_flags
 
 
 def gradient_norms(policy, losses: dict, weights: dict) -> dict[str, dict[str, float]]:
@@ -127,17 +124,16 @@ def main():
     parser.add_argument("--hypothesis", choices=HYPOTHESES, help="one of issue 13's, see its function")
     args, overrides = parser.parse_known_args()
     overrides = [flag for flag in overrides if flag != "--"]
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    set_up_environment(render_threads=None)
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.datasets import LeRobotDataset
     from lerobot.datasets.factory import make_dataset, resolve_delta_timestamps
     from lerobot.optim.factory import make_optimizer_and_scheduler
     from lerobot.policies import make_policy, make_pre_post_processors
     from lerobot.utils.random_utils import set_seed
-    from record_metaworld import record_once
 
     import lerobot_policy_cr  # noqa: F401  registers --policy.type=cr
+    from benchmarks.record_metaworld import record_once
     from lerobot_policy_cr.reusability import consumers_of, reusability_losses
 
     out = Path(args.out)

@@ -2,11 +2,11 @@
 step at bench size, π0.5 beside CR, and CR with each of its two network changes off alone
 (thoughts, the chunk-causal mask).
 
-    python benchmarks/profile_cr.py                       # compiled (inductor, --compile-mode default)
-    python benchmarks/profile_cr.py --eager --threads 1   # eager, on one core beside other work
+    python -m benchmarks.profile_cr                       # compiled (inductor, --compile-mode default)
+    python -m benchmarks.profile_cr --eager --threads 1   # eager, on one core beside other work
 
 For each model: the median wall time of an inference call (batch 1) and a training step (batch 4,
-as `benchmark_cr.py`), the profiler's self time per call in groups of ops (`GROUPS`: inductor's
+as `cost_cr.py`), the profiler's self time per call in groups of ops (`GROUPS`: inductor's
 C++ kernels, recorded by name with `cpp.enable_kernel_profile`, the compiled graphs' Python
 wrappers, dynamo's guard checks, ...; what no op covers is Python between them), the ops that take
 the most self time, and what dynamo did (graphs, graph breaks, recompiles). Writes
@@ -24,8 +24,8 @@ import torch
 from torch._dynamo.utils import counters
 from torch.profiler import ProfilerActivity, profile
 
-sys.path.insert(0, str(Path(__file__).parent))
-from benchmark_cr import build, cr_config, steps, train_batch_size
+from benchmarks.cost_cr import build, cr_config, steps, train_batch_size
+from benchmarks.grid import RESULTS_DIR
 
 MODELS = {  # name: (model, cr_config overrides)
     "pi05": ("pi05", {}),
@@ -88,14 +88,14 @@ def main():
     parser.add_argument("--repeats", type=int, default=10, help="inference calls profiled per model")
     parser.add_argument("--train-repeats", type=int, default=3)
     parser.add_argument("--models", default=",".join(MODELS))
-    parser.add_argument("--output", default=str(Path(__file__).parent / "results" / "profile.json"))
+    parser.add_argument("--output", default=str(RESULTS_DIR / "profile.json"))
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     torch._inductor.config.cpp.enable_kernel_profile = True
     compiled = {} if args.eager else {"compile_model": True, "compile_mode": args.compile_mode}
     report = {
-        "command": "python benchmarks/" + " ".join([Path(__file__).name, *sys.argv[1:]]),
+        "command": " ".join(["python -m", __spec__.name, *sys.argv[1:]]),
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "models": {},

@@ -10,21 +10,22 @@ from pathlib import Path
 import pytest
 
 pytestmark = pytest.mark.slow
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_check.py"
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_gpu_check_runs_at_the_tiny_size_on_cpu(tmp_path):
     output = tmp_path / "gpu_check.json"
     command = [
         sys.executable,
-        str(SCRIPT),
+        "-m",
+        "benchmarks.gpu_check",
         "--size=tiny",
         "--device=cpu",
         "--compile-mode=none",
         "--repeats=2",
     ]
     result = subprocess.run(
-        [*command, f"--output={output}"], check=False, capture_output=True, text=True, timeout=600
+        [*command, f"--output={output}"], check=False, capture_output=True, text=True, timeout=600, cwd=ROOT
     )
     assert result.returncode == 0, result.stderr[-3000:]
     report = json.loads(output.read_text())

@@ -1,6 +1,7 @@
 """`--env.type=cr_metaworld`: size, episode limit, seeded perturbations, and the expert recorder."""
 
 import json
+import os
 import sys
 
 import numpy as np
@@ -20,7 +21,6 @@ from lerobot_policy_cr.envs.metaworld_env import (
 )
 from lerobot_policy_cr.tiny_tokenizer import PACKAGED_TOKENIZER, load_tokenizer
 
-sys.path.insert(0, str(EXAMPLES))
 TASK = "button-press-v3"
 
 
@@ -164,7 +164,7 @@ def test_task_plays_the_held_out_variant_with_its_own_instruction():
 
 
 def test_recorder_keeps_successful_expert_episodes(tmp_path):
-    from record_metaworld import record
+    from benchmarks.record_metaworld import record
 
     dataset, success = record(tmp_path / "ds", [TASK], episodes=1, image_size=32, max_steps=150)
     assert success == {TASK: 1.0} and dataset.num_episodes == 1
@@ -186,8 +186,9 @@ def test_recorder_keeps_successful_expert_episodes(tmp_path):
 def test_record_once_records_one_finished_dataset_for_processes_that_share_it(tmp_path, monkeypatch):
     import threading
 
-    import record_metaworld
     from lerobot.datasets import LeRobotDataset
+
+    from benchmarks import record_metaworld
 
     calls = []
     real_record = record_metaworld.record
@@ -220,7 +221,7 @@ def test_record_once_records_one_finished_dataset_for_processes_that_share_it(tm
 
 
 def test_recorder_records_the_experts_under_a_graded_shift(tmp_path):
-    from record_metaworld import record
+    from benchmarks.record_metaworld import record
 
     shift = {"perturbation": "position_widened", "strength": 1.0}
     dataset, _ = record(tmp_path / "ds", [TASK], episodes=1, image_size=32, seed=5, **shift)
@@ -239,9 +240,11 @@ def test_the_main_job_runs_end_to_end_on_a_small_setting(tmp_path):
     import subprocess
 
     out = tmp_path / "main"
-    command = [sys.executable, str(EXAMPLES / "metaworld_main.py"), f"--out={out}", f"--tasks={TASK}",
+    command = [sys.executable, "-m", "examples.metaworld_main", f"--out={out}", f"--tasks={TASK}",
                "--episodes=1", "--steps=2", "--eval-episodes=2"]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=900, check=False)
+    path = os.pathsep.join([str(EXAMPLES.parent), *filter(None, [os.environ.get("PYTHONPATH")])])
+    result = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=900, check=False,
+                            env={**os.environ, "PYTHONPATH": path})  # fmt: skip
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert f"| {TASK} |" in result.stdout and "| **mean** |" in result.stdout
     assert (out / "reasoning" / "z_pca.png").stat().st_size > 0

@@ -8,11 +8,10 @@ import pytest
 from conftest import EXAMPLES
 
 sys.path.insert(0, str(EXAMPLES))
-sys.path.insert(0, str(EXAMPLES.parent / "benchmarks"))
 
 
 def test_success_table_has_a_row_per_task_and_the_mean():
-    from metaworld_main import success_table
+    from benchmarks.metaworld import success_table
 
     table = success_table({"none": {"a": 40.0, "b": 30.0}, "position": {"a": 20.0, "b": 0.0}})
     assert table.splitlines() == [
@@ -50,7 +49,7 @@ def grid_rows(cells):
 
 
 def test_success_table_is_the_mean_and_95_percent_t_interval_over_seeds():
-    from render_ablations import ci95, success_table
+    from benchmarks.render_grids import ci95, success_table
 
     rows = grid_rows([("full", 1, "none", 0.0, 40.0), ("full", 2, "none", 0.0, 20.0),
                       ("full", 3, "none", 0.0, 30.0), ("no_thoughts", 1, "none", 0.0, 10.0),
@@ -66,7 +65,7 @@ def test_success_table_is_the_mean_and_95_percent_t_interval_over_seeds():
 
 
 def test_paired_difference_is_a_t_interval_over_the_seeds_both_variants_have():
-    from render_ablations import paired_differences
+    from benchmarks.render_grids import paired_differences
 
     rows = grid_rows([("pi05_like", 1, "none", 0.0, 50.0), ("full", 1, "none", 0.0, 60.0),
                       ("pi05_like", 2, "none", 0.0, 40.0), ("full", 2, "none", 0.0, 40.0),
@@ -79,7 +78,7 @@ def test_paired_difference_is_a_t_interval_over_the_seeds_both_variants_have():
 
 
 def test_grids_side_by_side_pair_each_grid_on_its_own_seeds():
-    from render_ablations import side_by_side
+    from benchmarks.render_grids import side_by_side
 
     scratch = grid_rows([("pi05_like", 1, "none", 0.0, 50.0), ("full", 1, "none", 0.0, 60.0),
                          ("pi05_like", 2, "none", 0.0, 40.0), ("full", 2, "none", 0.0, 40.0),
@@ -99,7 +98,7 @@ def test_grids_side_by_side_pair_each_grid_on_its_own_seeds():
 
 
 def test_episode_noise_is_the_episode_variance_of_a_seed_mean_over_the_per_seed_variance():
-    from render_ablations import episode_noise
+    from benchmarks.render_grids import episode_noise
 
     def row(variant, seed, strength, a, b):
         return {"variant": variant, "seed": seed, "perturbation": "position_widened", "strength": strength,
@@ -115,7 +114,7 @@ def test_episode_noise_is_the_episode_variance_of_a_seed_mean_over_the_per_seed_
 
 
 def test_robustness_curve_and_sections_are_written(tmp_path):
-    from render_ablations import robustness_curve, write_section
+    from benchmarks.render_grids import robustness_curve, write_section
 
     rows = grid_rows([(v, s, p, x, 10.0 * s + x * 10) for v in ("full", "pi05_like") for s in (1, 2)
                       for p, x in (("none", 0.0), ("position_widened", 0.1), ("position_widened", 0.3))])  # fmt: skip
@@ -129,7 +128,7 @@ def test_robustness_curve_and_sections_are_written(tmp_path):
 
 
 def test_evidence_grid_pairs_seeds_and_names_each_shift():
-    from metaworld_ablations import EVIDENCE, STRENGTHS, evidence_cells, ungraded_strength
+    from benchmarks.grid_from_scratch import EVIDENCE, STRENGTHS, evidence_cells, ungraded_strength
 
     cells = evidence_cells()
     first = cells[: 2 * (1 + len(STRENGTHS))]
@@ -142,7 +141,7 @@ def test_evidence_grid_pairs_seeds_and_names_each_shift():
 
 
 def test_companion_tracking_pairs_error_with_success_over_all_cells_and_within_a_shift():
-    from render_ablations import companion_tracking
+    from benchmarks.render_grids import companion_tracking
 
     success = grid_rows([("full", 1, "none", 0.0, 80.0), ("full", 2, "none", 0.0, 60.0),
                          ("full", 1, "position_widened", 0.5, 40.0), ("full", 2, "position_widened", 0.5, 20.0),
@@ -158,7 +157,7 @@ def test_companion_tracking_pairs_error_with_success_over_all_cells_and_within_a
 
 
 def test_reusability_report_averages_each_code_source_over_seeds(tmp_path):
-    from render_ablations import render_reusability
+    from benchmarks.render_grids import render_reusability
 
     results = tmp_path / "reuse.jsonl"
     rows = [
@@ -178,7 +177,7 @@ def test_reusability_report_averages_each_code_source_over_seeds(tmp_path):
 
 
 def test_reusability_under_shift_is_what_another_sample_z_adds_per_consumer_and_shift(tmp_path):
-    from render_ablations import render_reusability_under_shift
+    from benchmarks.render_grids import render_reusability_under_shift
 
     def row(seed, consumer, perturbation, strength, own, shuffled):
         return {"variant": "full", "seed": seed, "consumer": consumer, "perturbation": perturbation,
@@ -233,7 +232,7 @@ def test_libero_pro_table_has_the_paper_layout_and_suite_means_of_complete_suite
 
 
 def test_from_base_grid_runs_each_cell_once_the_interface_choices_first_beside_full():
-    from metaworld_from_base import EVAL_SEEDS, INTERFACE_CHOICES, PAIRED_SEEDS, grid_cells
+    from benchmarks.grid_from_base import EVAL_SEEDS, INTERFACE_CHOICES, PAIRED_SEEDS, grid_cells
 
     cells = grid_cells()
     assert len(set(cells)) == len(cells)
@@ -250,7 +249,7 @@ def test_from_base_grid_runs_each_cell_once_the_interface_choices_first_beside_f
 
 
 def test_eval_seed_sets_are_averaged_per_cell_and_partial_cells_wait():
-    from render_ablations import merge_eval_seeds
+    from benchmarks.render_grids import merge_eval_seeds
 
     def row(variant, eval_seed, successes):
         return {"variant": variant, "seed": 1, "perturbation": "none", "strength": 0.0, "eval_seed": eval_seed,
@@ -270,7 +269,7 @@ def test_eval_seed_sets_are_averaged_per_cell_and_partial_cells_wait():
 
 
 def test_base_table_lists_each_own_task_and_the_mean_a_column_per_base():
-    from render_ablations import base_table
+    from benchmarks.render_grids import base_table
 
     first = "pi05_like-seed1/train/checkpoints/006000/pretrained_model"  # how the first base's rows name it
     committed = {"path": "benchmarks/base", "commit": "abc1234", "sha256": "0123456789abcdef"}

@@ -1,5 +1,5 @@
 """The grid from the base (issue 28): `pi05_like` and full CR fine-tuned from one pretrained
-base (benchmarks/metaworld_base.py) on the from-scratch grid's demos, for the same steps, on
+base (benchmarks/train_base.py) on the from-scratch grid's demos, for the same steps, on
 paired seeds; resumable, run by hand.
 
 Every cell is (variant, seed, perturbation, strength, eval_seed): fine-tune the variant with stock
@@ -7,28 +7,25 @@ lerobot-train `--policy.pretrained_path=<base>` (the main job's flags, CR's modu
 the base's), evaluate it with stock lerobot-eval at `none` and the graded `position_widened`
 strengths on two sets of episode seeds (`EVAL_SEEDS`: most of a seed's paired difference in the
 from-scratch grid was which episodes succeeded; the renderer averages a cell's sets), and append
-one row to FROM_BASE_RESULTS naming the base (the committed one, `metaworld_base.BASE_DIR`: its
+one row to FROM_BASE_RESULTS naming the base (the committed one, `train_base.BASE_DIR`: its
 path, training commit and weights hash; a cell is done only for the base its row names). The
 interface choices (`INTERFACE_CHOICES`, beside full on their seeds) come first, then the pairs,
 then the second tier (`SECOND_TIER`), each paired against full. `--calibrate-latent` fine-tunes
 full at each latent size of `LATENT_DIMS` (rows to LATENT_CALIBRATION), to fix `LATENT_DIM`.
 
-    MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_from_base.py --out outputs/from_base --seeds 1,3,5
-    python benchmarks/metaworld_from_base.py --calibrate-latent --seeds 1
+    MUJOCO_GL=egl OMP_NUM_THREADS=1 python -m benchmarks.grid_from_base --out outputs/from_base --seeds 1,3,5
+    python -m benchmarks.grid_from_base --calibrate-latent --seeds 1
+    python -m benchmarks.grid_from_base --pending   # the cells still to run for the committed base
 """
 
 import argparse
-import os
-import sys
 from pathlib import Path
+from typing import NamedTuple
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "examples"))
-
-from grid_results import EVIDENCE, FROM_BASE_RESULTS, LATENT_CALIBRATION, append, base_of, rows
-from metaworld_ablations import SEEDS, VARIANTS, cell_row, graded_shifts, train_variant
-from metaworld_base import trained_base
-from metaworld_main import TASKS
+from benchmarks.grid import append, pending, set_up_environment
+from benchmarks.grid_from_scratch import SEEDS, VARIANTS, cell_row, graded_shifts, train_variant
+from benchmarks.metaworld import EVIDENCE, FROM_BASE_RESULTS, LATENT_CALIBRATION, TASKS
+from benchmarks.train_base import trained_base
 
 # gemma_tiny's D = 64. The paper codes tau in R^2048 with d_z = 128, D/16; here D/16 = 4 ..
 # D/4 = 16 are calibrated (`--calibrate-latent`, two seeds, `none` and the first graded strength).
@@ -66,16 +63,40 @@ def run_name(variant: str, latent_dim: int) -> str:
     return variant if variant == "pi05_like" else f"{variant}-dz{latent_dim}"
 
 
-def grid_cells() -> list[tuple[str, int, str, float, int]]:
-    """(variant, seed, perturbation, strength, eval_seed), each once: the interface choices with
-    full on their seeds, the evidence pair seed by seed, then the second tier on its seeds."""
+class FromBaseCell(NamedTuple):
+    """A cell of the from-base grid: a variant fine-tuned with one seed, at one shift, evaluated
+    on one set of episode seeds (and, shared by the cells, from one base)."""
+
+    variant: str
+    seed: int
+    perturbation: str
+    strength: float
+    eval_seed: int
+
+
+class LatentCell(NamedTuple):
+    """A cell of the latent-size calibration: full CR at one d_z, one seed, one shift."""
+
+    latent_dim: int
+    seed: int
+    perturbation: str
+    strength: float
+
+
+def grid_cells() -> list[FromBaseCell]:
+    """The cells, each once: the interface choices with full on their seeds, the evidence pair
+    seed by seed, then the second tier on its seeds."""
     shifts = [(*shift, e) for shift in graded_shifts() for e in EVAL_SEEDS]
     paired = {"full": set().union(*INTERFACE_CHOICES.values())} | INTERFACE_CHOICES
     choices = [
-        (v, s, *shift) for s in SEEDS for v, seeds in paired.items() if s in seeds for shift in shifts[:4]
+        FromBaseCell(v, s, *shift)
+        for s in SEEDS
+        for v, seeds in paired.items()
+        if s in seeds
+        for shift in shifts[:4]
     ]
-    pair = [(v, s, *shift) for s in PAIRED_SEEDS for v in EVIDENCE for shift in shifts]
-    second = [(v, s, *shift) for s in SECOND_TIER_SEEDS for v in SECOND_TIER for shift in shifts]
+    pair = [FromBaseCell(v, s, *shift) for s in PAIRED_SEEDS for v in EVIDENCE for shift in shifts]
+    second = [FromBaseCell(v, s, *shift) for s in SECOND_TIER_SEEDS for v in SECOND_TIER for shift in shifts]
     return list(dict.fromkeys(choices + pair + second))
 
 
@@ -95,40 +116,33 @@ def run_cell(out, base, variant, seed, perturbation, strength, eval_seed, latent
     }
 
 
+def pending_cells(base: dict, variants, seeds) -> list[FromBaseCell]:
+    """The cells of `variants` and `seeds` that no row of `base` (its row fields) holds yet."""
+    cells = pending(FROM_BASE_RESULTS, grid_cells(), base=base["sha256"])
+    return [cell for cell in cells if cell.variant in variants and cell.seed in seeds]
+
+
 def fill(out, base, variants, seeds, steps, episodes):
-    done = {
-        (r["variant"], r["seed"], r["perturbation"], r["strength"], r["eval_seed"])
-        for r in rows(FROM_BASE_RESULTS)
-        if base_of(r) == base[1]["sha256"]
-    }
-    for cell in grid_cells():
-        if cell in done or cell[0] not in variants or cell[1] not in seeds:
-            continue
+    for cell in pending_cells(base[1], variants, seeds):
         row = run_cell(out, base, *cell, LATENT_DIM, steps, episodes)
         append(FROM_BASE_RESULTS, row)
-        print(f"{cell}: {row['overall_success']:.1f}% -> {FROM_BASE_RESULTS}", flush=True)
+        print(f"{tuple(cell)}: {row['overall_success']:.1f}% -> {FROM_BASE_RESULTS}", flush=True)
 
 
 def calibrate_latent(out, base, seeds, steps, episodes):
     """Full CR at each of LATENT_DIMS, at `none` and the first graded strength, the first eval set."""
-    done = {
-        (r["latent_dim"], r["seed"], r["strength"])
-        for r in rows(LATENT_CALIBRATION)
-        if base_of(r) == base[1]["sha256"]
-    }
-    shifts = graded_shifts()[:2]
-    for seed in seeds:
-        for latent_dim in LATENT_DIMS:
-            for perturbation, strength in shifts:
-                if (latent_dim, seed, strength) in done:
-                    continue
-                row = run_cell(out, base, "full", seed, perturbation, strength, EVAL_SEEDS[0], latent_dim,
-                               steps, episodes)  # fmt: skip
-                append(LATENT_CALIBRATION, row)
-                print(
-                    f"d_z={latent_dim} seed {seed} {perturbation} {strength}: {row['overall_success']:.1f}%",
-                    flush=True,
-                )
+    cells = (LatentCell(d, s, *shift) for s in seeds for d in LATENT_DIMS for shift in graded_shifts()[:2])
+    for latent_dim, seed, perturbation, strength in pending(
+        LATENT_CALIBRATION, cells, base=base[1]["sha256"]
+    ):
+        row = run_cell(
+            out, base, "full", seed, perturbation, strength, EVAL_SEEDS[0], latent_dim, steps, episodes
+        )
+        append(LATENT_CALIBRATION, row)
+        print(
+            f"d_z={latent_dim} seed {seed} {perturbation} {strength}: {row['overall_success']:.1f}%",
+            flush=True,
+        )
 
 
 def main():
@@ -140,15 +154,18 @@ def main():
     parser.add_argument("--variants", default=",".join((*INTERFACE_CHOICES, *EVIDENCE, *SECOND_TIER)))
     parser.add_argument("--seeds", default=",".join(map(str, PAIRED_SEEDS)))
     parser.add_argument("--calibrate-latent", action="store_true", help=f"full CR at d_z in {LATENT_DIMS}")
+    parser.add_argument("--pending", action="store_true", help="list the cells still to run, run none")
     args = parser.parse_args()
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from record_metaworld import record_once
-
     base = trained_base()
-    out = Path(args.out) / base[1]["sha256"]  # a fine-tune is reused only from its own base
     seeds = [int(s) for s in args.seeds.split(",")]
+    if args.pending:
+        for cell in pending_cells(base[1], args.variants.split(","), seeds):
+            print(tuple(cell))
+        return
+    set_up_environment()
+    from benchmarks.record_metaworld import record_once
+
+    out = Path(args.out) / base[1]["sha256"]  # a fine-tune is reused only from its own base
     record_once(out / "dataset", TASKS.split(","), args.expert_episodes)  # the from-scratch grid's demos
     if args.calibrate_latent:
         calibrate_latent(out, base, seeds, args.steps, args.episodes)

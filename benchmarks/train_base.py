@@ -25,23 +25,19 @@ CPUs: retrained from the same code and seeds, the first base, lost with its mach
 fine-tune whose episodes differed). The script publishes its trained base there once and refuses
 to replace a different one; rows name the base by the hash of its weights.
 
-    MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_base.py --out outputs/base
+    MUJOCO_GL=egl OMP_NUM_THREADS=1 python -m benchmarks.train_base --out outputs/base
 """
 
 import argparse
 import hashlib
 import json
-import os
 import shutil
-import sys
 from pathlib import Path
+from typing import NamedTuple
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "examples"))
-
-from grid_results import BASE_RESULTS, append, base_of, git_commit, rows
-from metaworld_ablations import EVAL_SEED, VARIANTS, evaluate, final_checkpoint, train_variant
-from metaworld_main import TASKS
+from benchmarks.grid import ROOT, append, git_commit, pending, set_up_environment
+from benchmarks.grid_from_scratch import EVAL_SEED, VARIANTS, evaluate, final_checkpoint, train_variant
+from benchmarks.metaworld import BASE_RESULTS, TASKS
 
 BASE_TASKS = (
     "reach-v3", "push-v3", "door-open-v3", "door-close-v3", "button-press-topdown-v3", "handle-press-v3",
@@ -92,7 +88,7 @@ def trained_base() -> tuple[Path, dict]:
     """The committed base and what a row says of it: its path in the repository, the commit it
     was trained at and the hash of its weights."""
     if not (BASE_DIR / "model.safetensors").exists():
-        raise FileNotFoundError(f"no base in {BASE_DIR}: run benchmarks/metaworld_base.py --out <dir>")
+        raise FileNotFoundError(f"no base in {BASE_DIR}: run python -m benchmarks.train_base --out <dir>")
     provenance = json.loads((BASE_DIR / "provenance.json").read_text())
     return BASE_DIR, {
         "path": str(BASE_DIR.relative_to(ROOT)),
@@ -102,12 +98,18 @@ def trained_base() -> tuple[Path, dict]:
 
 
 def train_base(out: Path, steps: int, expert_episodes: int) -> None:
-    from record_metaworld import record_once
+    from benchmarks.record_metaworld import record_once
 
     assert not set(BASE_TASKS) & set(TASKS.split(",")), "the grid's tasks are held out of the base"
     record_once(out / "dataset", list(BASE_TASKS), expert_episodes, seed=RECORD_SEED)
     train_variant(out, BASE_VARIANT, BASE_SEED, steps, VARIANTS[BASE_VARIANT], save_freq=steps // 6)
     publish_base(out, steps)
+
+
+class BaseTask(NamedTuple):
+    """A row of BASE_RESULTS names its task (and the base and episodes it was evaluated with)."""
+
+    task: str
 
 
 def evaluate_base(out: Path, episodes: int) -> None:
@@ -116,10 +118,8 @@ def evaluate_base(out: Path, episodes: int) -> None:
     the tasks before it), once per task, base and episode count."""
     checkpoint, base = trained_base()
     steps = json.loads((checkpoint / "provenance.json").read_text())["train_steps"]
-    done = {(r["task"], base_of(r), r["episodes"]) for r in rows(BASE_RESULTS)}
-    for task in BASE_TASKS:
-        if (task, base["sha256"], episodes) in done:
-            continue
+    cells = (BaseTask(task) for task in BASE_TASKS)
+    for (task,) in pending(BASE_RESULTS, cells, base=base["sha256"], episodes=episodes):
         success = evaluate(checkpoint, out / "base-eval" / f"{task}-{base['sha256']}", "none", 0.0, episodes,
                            EVAL_SEED, (task,))["success"][task]  # fmt: skip
         append(BASE_RESULTS, {"task": task, "success": success, "episodes": episodes,
@@ -135,9 +135,7 @@ def main():
     parser.add_argument("--expert-episodes", type=int, default=20, help="recorded per task")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task")
     args = parser.parse_args()
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    set_up_environment()
     out = Path(args.out)
     train_base(out, args.steps, args.expert_episodes)
     print(f"base: {BASE_DIR}", flush=True)

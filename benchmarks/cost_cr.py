@@ -1,10 +1,10 @@
 """CR's cost over π0.5, measured side by side in one run, on one device, at the same dims.
 
-    python benchmarks/benchmark_cr.py                     # tiny + bench on CPU, with the scaling grid
-    python benchmarks/benchmark_cr.py --sizes full        # π0.5 sizes in bf16 on a GPU
-    python benchmarks/benchmark_cr.py --passes            # + time per Gemma pass (prefix, thoughts, Euler)
-    python benchmarks/benchmark_cr.py --compile --sizes bench   # compiled CR / compiled π0.5, beside eager
-    python benchmarks/benchmark_cr.py --compile --sizes bench --gradient-checkpointing \
+    python -m benchmarks.cost_cr                     # tiny + bench on CPU, with the scaling grid
+    python -m benchmarks.cost_cr --sizes full        # π0.5 sizes in bf16 on a GPU
+    python -m benchmarks.cost_cr --passes            # + time per Gemma pass (prefix, thoughts, Euler)
+    python -m benchmarks.cost_cr --compile --sizes bench   # compiled CR / compiled π0.5, beside eager
+    python -m benchmarks.cost_cr --compile --sizes bench --gradient-checkpointing \
         --output benchmarks/results/compile_checkpointing.json     # the same, checkpointed
 
 Figures (median over --repeats after --warmup; on CPU the ratios are medians of ratios of
@@ -23,7 +23,8 @@ teacher pass and sampler; π0.5's `forward` and `sample_actions` wrapped as LeRo
 wraps them, both traced by `modeling_cr.compiled`), inference at batch 1 and a training step,
 each pair timed in turns; the first call compiles. It does so in each of the three fine-tuning recipes (`RECIPES`: full, expert-only with
 `train_expert_only=true`, LoRA at LeRobot's default targets and rank), both models alike.
-Writes the table to stdout and everything to --output (JSON).
+Writes the table to stdout and everything to --output (JSON, default results/benchmark.json,
+results/compile.json with --compile).
 """
 
 import argparse
@@ -42,6 +43,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, PI05Policy, PI05Pytorch
 
+from benchmarks.grid import RESULTS_DIR
 from lerobot_policy_cr import CRConfig
 from lerobot_policy_cr.adapters import add_adapter, default_targets
 from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy, compiled
@@ -312,8 +314,9 @@ def cpu_peak_rss(model: str, size: str, args, point: dict | None = None) -> floa
     # (repeatable to 0.1 MiB; with its default arenas the peak varies by +-50 MiB run to run).
     env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_ARENA_MAX": "1"}
     out = subprocess.run(
-        [sys.executable, __file__, "--rss-probe", probe], capture_output=True, text=True, check=True, env=env
-    )
+        [sys.executable, "-m", __spec__.name, "--rss-probe", probe],
+        capture_output=True, text=True, check=True, env=env, cwd=RESULTS_DIR.parents[1],
+    )  # fmt: skip
     return json.loads(out.stdout.strip().splitlines()[-1])["peak_mib"]
 
 
@@ -541,7 +544,9 @@ def main():
     )
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument(
-        "--output", default=None, help="JSON (default results.json, results/compile.json with --compile)"
+        "--output",
+        default=None,
+        help="JSON (default results/benchmark.json, results/compile.json with --compile)",
     )
     parser.add_argument("--rss-probe", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -552,13 +557,12 @@ def main():
     torch.manual_seed(0)
     device = "cuda" if "full" in args.sizes else "cpu"
     report = {
-        "command": "python benchmarks/" + " ".join([Path(__file__).name, *sys.argv[1:]]),
+        "command": " ".join(["python -m", __spec__.name, *sys.argv[1:]]),
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "threads": torch.get_num_threads(),
                     "device": torch.cuda.get_device_name() if device == "cuda" else "cpu", "torch": torch.__version__},
         "sizes": {},
     }  # fmt: skip
-    default_output = "results/compile.json" if args.compile else "results.json"
-    args.output = args.output or str(Path(__file__).parent / default_output)
+    args.output = args.output or str(RESULTS_DIR / ("compile.json" if args.compile else "benchmark.json"))
     for size in args.sizes:
         if args.compile:
             report["sizes"][size] = {"compile": compiled_table(size, args)}

@@ -1,7 +1,7 @@
 """CR against π0.5 and CR's ablations on Meta-World: the same data, steps and seeds; resumable, run by hand.
 
 Every cell is (variant, training seed, perturbation, strength): train the variant with stock
-lerobot-train (the main job's flags, examples/metaworld_main.py), evaluate it with stock
+lerobot-train (the main job's flags, benchmarks/metaworld.py), evaluate it with stock
 lerobot-eval (`--env.type=cr_metaworld`) on the same episode seeds as every other cell, and
 append one JSON line to the grid's results file. Cells already there are skipped and a trained
 checkpoint is reused, so a grid fills over several sessions: stop it any time and run the same
@@ -17,24 +17,20 @@ with thoughts, its error from another sample's z (EVIDENCE_REUSABILITY); no roll
 Run two processes on different seeds with OMP_NUM_THREADS=1 each (2 cores): each trains a
 variant in ~5 min and evaluates a cell in ~2.5-4 min (benchmarks/README.md, "What a cell costs").
 
-    MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/metaworld_ablations.py --seeds 1   # fill
-    python benchmarks/metaworld_ablations.py --calibrate --variants pi05_like --seeds 1 \
+    MUJOCO_GL=egl OMP_NUM_THREADS=1 python -m benchmarks.grid_from_scratch --seeds 1   # fill
+    python -m benchmarks.grid_from_scratch --calibrate --variants pi05_like --seeds 1 \
         --strengths 0.05,0.1,0.2,0.3 --episodes 10   # eval only, rows to CALIBRATION
-    python benchmarks/metaworld_ablations.py --report    # tables and curve -> benchmarks/README.md
+    python -m benchmarks.grid_from_scratch --report    # tables and curve -> benchmarks/README.md
+    python -m benchmarks.grid_from_scratch --pending   # the cells still to run, nothing run
 """
 
 import argparse
-import json
-import os
-import shutil
-import sys
-import time
 from pathlib import Path
+from typing import NamedTuple
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "examples"))
-
-from grid_results import (
+from benchmarks import grid
+from benchmarks.grid import Cell, append, git_commit, pending
+from benchmarks.metaworld import (
     CALIBRATION,
     COMPANION,
     EVIDENCE,
@@ -42,12 +38,11 @@ from grid_results import (
     EVIDENCE_REUSABILITY,
     RESULTS,
     REUSABILITY,
-    append,
-    git_commit,
-    rows,
+    TASKS,
+    eval_flags,
+    success_fields,
+    train_flags,
 )
-from metaworld_main import TASKS, eval_flags, lerobot, train_flags
-
 from lerobot_policy_cr.envs.configuration_metaworld import GRADED
 
 VARIANTS = {
@@ -84,7 +79,7 @@ HELD_OUT_EPISODES = 3  # per task, at every shift
 # The first episode seed of every cell of these grids. (It meets the expert recordings: the
 # second task's demos were recorded from seeds 1000 + try, so at `none` most of drawer-open's
 # evaluation starts are training starts; the graded shifts draw other starts from them. The
-# from-base grid evaluates away from every recording seed: metaworld_from_base.EVAL_SEEDS.)
+# from-base grid evaluates away from every recording seed: grid_from_base.EVAL_SEEDS.)
 EVAL_SEED = 1000
 
 
@@ -98,20 +93,22 @@ def graded_shifts() -> list[tuple[str, float]]:
     return [("none", 0.0)] + [("position_widened", s) for s in STRENGTHS]
 
 
-def evidence_cells() -> list[tuple[str, int, str, float]]:
-    """(variant, seed, perturbation, strength) of the evidence grid, most informative first: the
-    pair (`EVIDENCE`) seed by seed, then the second tier on the first six seeds."""
+def evidence_cells() -> list[Cell]:
+    """The cells of the evidence grid, most informative first: the pair (`EVIDENCE`) seed by
+    seed, then the second tier on the first six seeds."""
     shifts = graded_shifts()
-    evidence = [(v, s, *shift) for s in SEEDS for v in EVIDENCE for shift in shifts]
-    second = [(v, s, *shift) for s in PAIRED_SEEDS for v in SECOND_TIER for shift in shifts]
+    evidence = [Cell(v, s, *shift) for s in SEEDS for v in EVIDENCE for shift in shifts]
+    second = [Cell(v, s, *shift) for s in PAIRED_SEEDS for v in SECOND_TIER for shift in shifts]
     return evidence + second
 
 
-def ablation_cells() -> list[tuple[str, int, str, float]]:
+def ablation_cells() -> list[Cell]:
     """The ablation grid of issues 1-13: every variant but `pi05_like`, seeds 1-3, `none` and the
     ungraded families."""
     variants = [v for v in VARIANTS if v != "pi05_like"]
-    return [(v, s, p, ungraded_strength(p)) for s in OLD_SEEDS for v in variants for p in ("none", *LEGACY)]
+    return [
+        Cell(v, s, p, ungraded_strength(p)) for s in OLD_SEEDS for v in variants for p in ("none", *LEGACY)
+    ]
 
 
 GRIDS = {"evidence": (EVIDENCE_RESULTS, evidence_cells), "ablations": (RESULTS, ablation_cells)}
@@ -119,30 +116,24 @@ GRIDS = {"evidence": (EVIDENCE_RESULTS, evidence_cells), "ablations": (RESULTS, 
 
 def final_checkpoint(out: Path, variant: str, seed: int, steps: int) -> Path:
     """Where a variant's training run saves its last step (complete once it exists)."""
-    return out / f"{variant}-seed{seed}" / "train" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+    return grid.final_checkpoint(out / f"{variant}-seed{seed}" / "train", steps)
+
+
+def train_commit(out: Path, variant: str, seed: int) -> str:
+    """The commit a variant's training run started at (`train_variant`)."""
+    return (out / f"{variant}-seed{seed}" / "train_commit").read_text().strip()
 
 
 def train_variant(
     out: Path, variant: str, seed: int, steps: int, flags: list[str], save_freq: int | None = None
 ) -> Path:
-    """The variant's checkpoint, trained on out/dataset with the main job's flags and `flags`:
-    reused when complete, resumed when a run stopped half-way (checkpoints every `save_freq`
-    steps, default half the run). The commit it was trained at is kept beside it
+    """The variant's checkpoint, trained on out/dataset with the main job's flags and `flags`
+    (`grid.train`: reused when complete, resumed when a run stopped half-way; checkpoints every
+    `save_freq` steps, default half the run). The commit it was trained at is kept beside it
     (`train_commit`), for the rows to name."""
-    train_dir = out / f"{variant}-seed{seed}" / "train"
-    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
-    final = final_checkpoint(out, variant, seed, steps)
-    if final.exists():
-        return checkpoint
-    if checkpoint.exists():
-        lerobot("lerobot-train", "--resume=true", f"--config_path={checkpoint / 'train_config.json'}")
-    else:
-        shutil.rmtree(train_dir, ignore_errors=True)
-        train_dir.parent.mkdir(parents=True, exist_ok=True)
-        (train_dir.parent / "train_commit").write_text(git_commit() + "\n")
-        main_flags = train_flags(out / "dataset", train_dir, steps, seed, save_freq=save_freq or steps // 2)
-        lerobot("lerobot-train", *main_flags, *flags)
-    return checkpoint
+    run = out / f"{variant}-seed{seed}"
+    main_flags = train_flags(out / "dataset", run / "train", steps, seed, save_freq=save_freq or steps // 2)
+    return grid.train(run / "train", [*main_flags, *flags], steps, commit_file=run / "train_commit")
 
 
 def evaluate(
@@ -155,22 +146,12 @@ def evaluate(
     tasks: tuple[str, ...] = tuple(TASKS.split(",")),
 ) -> dict:
     """One stock lerobot-eval over `tasks` (the grid's three; episode seeds from `eval_seed`, the
-    same for every cell of a grid); the row's success fields, each episode's success included
-    (cells pair episode by episode)."""
-    shutil.rmtree(eval_dir, ignore_errors=True)
-    start = time.time()
+    same for every cell of a grid; `grid.evaluate`); the row's success fields, each episode's
+    success included (cells pair episode by episode)."""
     flags = eval_flags(checkpoint, eval_dir, ",".join(tasks), perturbation, episodes, episodes, eval_seed)
-    lerobot("lerobot-eval", *flags, *([f"--env.strength={strength}"] if perturbation in GRADED else []))
-    info = json.loads((eval_dir / "eval_info.json").read_text())
-    return {
-        "success": {task: group["pc_success"] for task, group in info["per_group"].items()},
-        "episode_successes": {
-            t["task_group"]: [bool(x) for x in t["metrics"]["successes"]] for t in info["per_task"]
-        },
-        "episodes_per_task": episodes,
-        "overall_success": info["overall"]["pc_success"],
-        "eval_seconds": round(time.time() - start),
-    }
+    strength_flags = [f"--env.strength={strength}"] if perturbation in GRADED else []
+    info, seconds = grid.evaluate(eval_dir, [*flags, *strength_flags])
+    return {**success_fields(info), "episodes_per_task": episodes, "eval_seconds": round(seconds)}
 
 
 def cell_row(
@@ -209,22 +190,16 @@ def run_cell(
 def calibrate(out: Path, steps: int, episodes: int, variants: list[str], seeds: list[int], strengths) -> None:
     """Eval only: each trained checkpoint of `variants` x `seeds` at each graded strength, rows
     appended to CALIBRATION (same fields as RESULTS), to choose `STRENGTHS`."""
-    done = {(r["variant"], r["seed"], r["strength"], r["episodes_per_task"]) for r in rows(CALIBRATION)}
-    for variant in variants:
-        for seed in seeds:
-            final = final_checkpoint(out, variant, seed, steps)
-            if not final.exists():
-                print(f"calibrate: {variant} seed {seed} is not trained ({final}): skipped", flush=True)
-                continue
-            for strength in strengths:
-                if (variant, seed, strength, episodes) in done:
-                    continue
-                eval_dir = out / f"{variant}-seed{seed}" / f"calibrate-{strength:g}"
-                row = cell_row(final, eval_dir, variant, seed, "position_widened", strength, episodes)
-                append(CALIBRATION, row)
-                print(
-                    f"calibrate {variant} seed {seed} s={strength}: {row['overall_success']:.1f}%", flush=True
-                )
+    cells = (Cell(v, s, "position_widened", x) for v in variants for s in seeds for x in strengths)
+    for variant, seed, perturbation, strength in pending(CALIBRATION, cells, episodes_per_task=episodes):
+        final = final_checkpoint(out, variant, seed, steps)
+        if not final.exists():
+            print(f"calibrate: {variant} seed {seed} is not trained ({final}): skipped", flush=True)
+            continue
+        eval_dir = out / f"{variant}-seed{seed}" / f"calibrate-{strength:g}"
+        row = cell_row(final, eval_dir, variant, seed, perturbation, strength, episodes)
+        append(CALIBRATION, row)
+        print(f"calibrate {variant} seed {seed} s={strength}: {row['overall_success']:.1f}%", flush=True)
 
 
 def held_out_root(out: Path, strength: float) -> Path:
@@ -234,7 +209,7 @@ def held_out_root(out: Path, strength: float) -> Path:
 
 
 def record_held_out(out: Path) -> None:
-    from record_metaworld import record_once
+    from benchmarks.record_metaworld import record_once
 
     for strength in (0.0, *STRENGTHS):
         root = held_out_root(out, strength)
@@ -249,21 +224,15 @@ def score_companion(out: Path, steps: int, variants: list[str], seeds: list[int]
     episodes at `none` and at each graded strength (no rollouts: `flow_matching_scores`)."""
     from lerobot_policy_cr.reusability import flow_matching_scores
 
-    done = {(r["variant"], r["seed"], r["strength"]) for r in rows(COMPANION)}
-    for variant in variants:
-        for seed in seeds:
-            final = final_checkpoint(out, variant, seed, steps)
-            if not final.exists():
-                continue
-            for perturbation, strength in graded_shifts():
-                if (variant, seed, strength) in done:
-                    continue
-                error = flow_matching_scores(str(final), str(held_out_root(out, strength)), 8, 32)
-                train_commit = (out / f"{variant}-seed{seed}" / "train_commit").read_text().strip()
-                append(COMPANION, {"variant": variant, "seed": seed, "perturbation": perturbation,
-                                   "strength": strength, "fm_error": error, "train_commit": train_commit,
-                                   "commit": git_commit()})  # fmt: skip
-                print(f"companion {variant} seed {seed} s={strength}: {error:.4f}", flush=True)
+    cells = (Cell(v, s, *shift) for v in variants for s in seeds for shift in graded_shifts())
+    for cell in pending(COMPANION, cells):
+        final = final_checkpoint(out, cell.variant, cell.seed, steps)
+        if not final.exists():
+            continue
+        error = flow_matching_scores(str(final), str(held_out_root(out, cell.strength)), 8, 32)
+        append(COMPANION, {**cell._asdict(), "fm_error": error, "train_commit": train_commit(out, *cell[:2]),
+                           "commit": git_commit()})  # fmt: skip
+        print(f"companion {cell.variant} seed {cell.seed} s={cell.strength}: {error:.4f}", flush=True)
 
 
 def score_reusability(
@@ -282,59 +251,66 @@ def score_reusability(
 
     from lerobot_policy_cr.reusability import consumers_of, reusability_scores
 
-    done = {(r["variant"], r["seed"], r["consumer"], r.get("strength", 0.0)) for r in rows(results)}
     for variant in variants:
         for seed in seeds:
             final = final_checkpoint(out, variant, seed, steps)
             if not final.exists():
                 continue
-            train_commit = (out / f"{variant}-seed{seed}" / "train_commit").read_text().strip()
-            for consumer in consumers_of(PreTrainedConfig.from_pretrained(final)):
-                for perturbation, strength in shifts:
-                    if (variant, seed, consumer, strength) in done:
-                        continue
-                    root = held_out_root(out, strength)
-                    scores = reusability_scores(str(final), str(root), 8, 32, consumer)
-                    append(results, {"variant": variant, "seed": seed, "perturbation": perturbation,
-                                     "strength": strength, **scores, "train_commit": train_commit,
-                                     "commit": git_commit()})  # fmt: skip
-                    print(f"reusability {variant} seed {seed} s={strength}: {scores}", flush=True)
+            consumers = consumers_of(PreTrainedConfig.from_pretrained(final))
+            cells = (Scored(variant, seed, c, *shift) for c in consumers for shift in shifts)
+            for cell in pending(results, cells):
+                scores = reusability_scores(
+                    str(final), str(held_out_root(out, cell.strength)), 8, 32, cell.consumer
+                )
+                fields = {k: v for k, v in cell._asdict().items() if k != "consumer"}
+                append(results, {**fields, **scores, "train_commit": train_commit(out, variant, seed),
+                                 "commit": git_commit()})  # fmt: skip
+                print(f"reusability {variant} seed {seed} s={cell.strength}: {scores}", flush=True)
 
 
-def score_held_out(out: Path, grid: str, steps: int, variants: list[str], seeds: list[int]) -> None:
+def score_held_out(out: Path, grid_name: str, steps: int, variants: list[str], seeds: list[int]) -> None:
     """The no-rollout scores of every trained checkpoint: the ablation grid's reusability in
     distribution (REUSABILITY); the evidence grid's reusability (EVIDENCE_REUSABILITY) and
     flow-matching error (COMPANION) at `none` and at every graded strength."""
-    if grid == "ablations":
+    if grid_name == "ablations":
         score_reusability(out, steps, variants, seeds, REUSABILITY, [("none", 0.0)])
         return
     score_reusability(out, steps, variants, seeds, EVIDENCE_REUSABILITY, graded_shifts())
     score_companion(out, steps, variants, seeds)
 
 
+class Scored(NamedTuple):
+    """A reusability row's cell: one consumer of a trained variant's codes, at one shift."""
+
+    variant: str
+    seed: int
+    consumer: str
+    perturbation: str
+    strength: float
+
+
 def fill(
     out: Path,
-    grid: str,
+    grid_name: str,
     steps: int,
     episodes: int,
     expert_episodes: int,
     variants: list[str],
     seeds: list[int],
 ) -> None:
-    from record_metaworld import record_once
+    from benchmarks.record_metaworld import record_once
 
     record_once(out / "dataset", TASKS.split(","), expert_episodes)
     record_held_out(out)  # other seeds than the training data, at every graded shift
-    score_held_out(out, grid, steps, variants, seeds)
-    results, cells = GRIDS[grid]
-    done = {(r["variant"], r["seed"], r["perturbation"], r["strength"]) for r in rows(results)}
-    for cell in cells():
-        if cell in done or cell[0] not in variants or cell[1] not in seeds:
+    score_held_out(out, grid_name, steps, variants, seeds)
+    results, cells = GRIDS[grid_name]
+    for cell in pending(results, cells()):
+        if cell.variant not in variants or cell.seed not in seeds:
             continue
         row = run_cell(out, *cell, steps, episodes)
         append(results, row)
-        print(f"{cell}: {row['overall_success']:.1f}% -> {results}", flush=True)
-        score_held_out(out, grid, steps, variants, seeds)
+        print(f"{tuple(cell)}: {row['overall_success']:.1f}% -> {results}", flush=True)
+        score_held_out(out, grid_name, steps, variants, seeds)
 
 
 def main():
@@ -354,6 +330,9 @@ def main():
     parser.add_argument("--strengths", default="0.05,0.1,0.2,0.3,0.5", help="with --calibrate")
     parser.add_argument("--report", action="store_true", help="render the tables and plots from RESULTS")
     parser.add_argument(
+        "--pending", action="store_true", help="list the --grid's cells still to run, run none"
+    )
+    parser.add_argument(
         "--companion",
         action="store_true",
         help="only the no-rollout scores of trained checkpoints (held-out error, reusability)",
@@ -366,15 +345,17 @@ def main():
     if unknown := sorted(set(seeds) - set(SEEDS)):
         parser.error(f"--seeds: unknown {unknown}; choose from {list(SEEDS)}")
     if args.report:
-        from render_ablations import render_all
+        from benchmarks.render_grids import render_all
 
         print(render_all())
         return
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    # Mesa's software renderer, one thread per context: faster beside a second grid process
-    # (benchmarks/README.md, "What a cell costs").
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    if args.pending:
+        results, cells = GRIDS[args.grid]
+        for cell in pending(results, cells()):
+            if cell.variant in variants and cell.seed in seeds:
+                print(tuple(cell))
+        return
+    grid.set_up_environment()
     out = Path(args.out or f"outputs/{args.grid}")
     if args.calibrate:
         strengths = [float(s) for s in args.strengths.split(",")]

@@ -13,7 +13,7 @@ action of these experts is ±1 and nearly constant within an episode, so its q01
 around 0.2 and QUANTILES maps most gripper values far outside [-1, 1] (training sat at loss ~78).
 The min/max over the dataset are exact for a bounded action space.
 
-    MUJOCO_GL=egl python examples/record_metaworld.py --root outputs/metaworld/dataset \\
+    MUJOCO_GL=egl python -m benchmarks.record_metaworld --root outputs/metaworld/dataset \\
         --tasks window-open-v3,drawer-open-v3,button-press-v3 --episodes 15
 """
 

@@ -1,4 +1,5 @@
-"""Render the Meta-World grids (benchmarks/metaworld_ablations.py) into benchmarks/README.md.
+"""Render the Meta-World grids (grid_from_scratch.py, train_base.py, grid_from_base.py) into
+benchmarks/README.md (and the two evidence grids side by side into README.md), with their plots.
 
 Every cell is the overall success (%) over the three tasks, as mean ± the half-width of its 95 %
 confidence interval over training seeds: a t interval, mean ± t(0.975, n - 1) · s / sqrt(n) with
@@ -7,7 +8,7 @@ full − pi05_like at a shift is the same t interval over the per-seed differenc
 trained with the same seed and evaluated on the same episodes (a paired t over seeds; episodes
 are not resampled, so the interval is over training seeds only).
 
-    python benchmarks/render_ablations.py    # or: python benchmarks/metaworld_ablations.py --report
+    python -m benchmarks.render_grids    # or: python -m benchmarks.grid_from_scratch --report
 """
 
 from collections import defaultdict
@@ -18,23 +19,22 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-from grid_results import (
+from scipy import stats
+
+from benchmarks.grid import FIRST_BASE, base_of, write_section
+from benchmarks.grid import rows as read_rows
+from benchmarks.metaworld import (
     BASE_RESULTS,
     CALIBRATION,
     COMPANION,
     EVIDENCE,
     EVIDENCE_RESULTS,
     EVIDENCE_REUSABILITY,
-    FIRST_BASE,
     FROM_BASE_RESULTS,
     LATENT_CALIBRATION,
     RESULTS,
     REUSABILITY,
-    base_of,
 )
-from grid_results import rows as read_rows
-from scipy import stats
-
 from lerobot_policy_cr.envs.configuration_metaworld import GRADED
 
 README = Path(__file__).resolve().parent / "README.md"
@@ -382,55 +382,43 @@ def render_companion(results: Path = COMPANION, evidence: Path = EVIDENCE_RESULT
     )
 
 
-def write_section(readme: Path, name: str, text: str) -> None:
-    """Replace what stands between `<!-- name -->` and `<!-- /name -->` in readme with text."""
-    begin, end = f"<!-- {name} -->", f"<!-- /{name} -->"
-    content = readme.read_text()
-    if begin not in content or end not in content:
-        raise ValueError(f"{readme} has no {begin} ... {end} section to write the {name} table into")
-    head, rest = content.split(begin, 1)
-    readme.write_text(f"{head}{begin}\n{text}\n{end}{rest.split(end, 1)[1]}")
-
-
 def render_all(readme: Path = README, root_readme: Path = ROOT_README) -> str:
     """Every table and plot of the grids that have results, written into readme's sections (and
-    the two evidence grids side by side into root_readme's too)."""
+    the two evidence grids side by side into root_readme's too); their text, in that order."""
     written, grids = [], {}
+
+    def put(section: str, text: str, *readmes: Path) -> None:
+        for target in readmes or (readme,):
+            write_section(target, section, text)
+        written.append(text)
+
     if EVIDENCE_RESULTS.exists():
         rows = grids["from scratch"] = read_rows(EVIDENCE_RESULTS)
-        tables = "\n\n".join([success_table(rows), paired_differences(rows), episode_noise(rows)])
         robustness_curve(
             {"Meta-World (3 tasks), trained from scratch": rows}, EVIDENCE_RESULTS.with_suffix(".png")
         )
-        write_section(readme, "evidence", tables)
-        written.append(tables)
+        put("evidence", "\n\n".join([success_table(rows), paired_differences(rows), episode_noise(rows)]))
     if COMPANION.exists():
-        companion = render_companion()
-        write_section(readme, "companion", companion)
-        written.append(companion)
+        put("companion", render_companion())
     if EVIDENCE_REUSABILITY.exists():
-        under_shift = render_reusability_under_shift()
-        write_section(readme, "reusability_under_shift", under_shift)
-        written.append(under_shift)
+        put("reusability_under_shift", render_reusability_under_shift())
     if BASE_RESULTS.exists():
-        base = base_table(read_rows(BASE_RESULTS))
-        write_section(readme, "base", base)
-        written.append(base)
+        put("base", base_table(read_rows(BASE_RESULTS)))
     if FROM_BASE_RESULTS.exists():  # the committed base's grid, and the first base's rows apart
         all_rows = read_rows(FROM_BASE_RESULTS)
         for section, first in (("from_base", False), ("from_first_base", True)):
             rows = merge_eval_seeds([r for r in all_rows if (base_of(r) == FIRST_BASE) == first])
             others = [v for v in dict.fromkeys(r["variant"] for r in rows) if v not in EVIDENCE]
             against_full = [paired_differences(rows, v, CANDIDATE, target=None) for v in others]
-            tables = "\n\n".join(
-                [success_table(rows), paired_differences(rows), episode_noise(rows), *against_full]
-            )
             if not first:
                 grids["from the base"] = rows
-            write_section(readme, section, tables)
-            written.append(tables)
+            put(
+                section,
+                "\n\n".join(
+                    [success_table(rows), paired_differences(rows), episode_noise(rows), *against_full]
+                ),
+            )
     if len(grids) == 2:
-        both = side_by_side(grids)
         robustness_curve(  # the pair only: the from-base grid's other variants have their tables
             {
                 f"Meta-World (3 tasks), {t}": [r for r in rows if r["variant"] in EVIDENCE]
@@ -438,26 +426,17 @@ def render_all(readme: Path = README, root_readme: Path = ROOT_README) -> str:
             },
             GRIDS_FIGURE,
         )
-        for target in (readme, root_readme):
-            write_section(target, "grids", both)
-        written.append(both)
+        put("grids", side_by_side(grids), readme, root_readme)
     if LATENT_CALIBRATION.exists():
-        latent = success_table(
-            [r | {"variant": f"full d_z={r['latent_dim']}"} for r in read_rows(LATENT_CALIBRATION)]
-        )
-        write_section(readme, "latent_calibration", latent)
-        written.append(latent)
+        rows = [r | {"variant": f"full d_z={r['latent_dim']}"} for r in read_rows(LATENT_CALIBRATION)]
+        put("latent_calibration", success_table(rows))
     if CALIBRATION.exists():
-        calibration = success_table(read_rows(CALIBRATION))
-        write_section(readme, "calibration", calibration)
-        written.append(calibration)
+        put("calibration", success_table(read_rows(CALIBRATION)))
     rows = read_rows(RESULTS)
-    table = success_table(rows)
     ablation_plot(rows, RESULTS.with_suffix(".png"))
-    write_section(readme, "ablations", table)
-    reusability = render_reusability()
-    write_section(readme, "reusability", reusability)
-    return "\n\n".join([*written, table, reusability])
+    put("ablations", success_table(rows))
+    put("reusability", render_reusability())
+    return "\n\n".join(written)
 
 
 if __name__ == "__main__":

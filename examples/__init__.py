@@ -1,0 +1,1 @@
+"""Examples of the plugin: run them from the repository root (`python -m examples.metaworld_main`)."""
