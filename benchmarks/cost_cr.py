@@ -43,7 +43,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, PI05Policy, PI05Pytorch
 
-from benchmarks.grid import RESULTS_DIR
+from benchmarks.grid import RESULTS_DIR, ROOT
 from lerobot_policy_cr import CRConfig
 from lerobot_policy_cr.adapters import add_adapter, default_targets
 from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy, compiled
@@ -315,7 +315,7 @@ def cpu_peak_rss(model: str, size: str, args, point: dict | None = None) -> floa
     env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_ARENA_MAX": "1"}
     out = subprocess.run(
         [sys.executable, "-m", __spec__.name, "--rss-probe", probe],
-        capture_output=True, text=True, check=True, env=env, cwd=RESULTS_DIR.parents[1],
+        capture_output=True, text=True, check=True, env=env, cwd=ROOT,
     )  # fmt: skip
     return json.loads(out.stdout.strip().splitlines()[-1])["peak_mib"]
 
