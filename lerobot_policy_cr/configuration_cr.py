@@ -50,10 +50,10 @@ class CRConfig(PI05Config):
     # from L_fm and L_verify through the committed tau_hat = p_psi(q_phi(tau)) and the codes z.
     # True: L_wae also shapes tau, so the VLM can make its thoughts easy to code instead of useful.
     # False departs from the paper, so it stands on the grids: fine-tuned from a pretrained base at
-    # d_z = 4 < D (benchmarks/metaworld_from_base.py, 6 paired seeds, 120 episodes per cell), True
+    # d_z = 4 < D (benchmarks/grid_from_base.py, 6 paired seeds, 120 episodes per cell), True
     # is 10.0 points below False in distribution (95 % CI [-16.1, -3.9]) and 8.7 below under
     # position_widened 0.2 ([-13.0, -4.5]); trained from scratch at d_z > D
-    # (benchmarks/metaworld_ablations.py, 3 seeds, both with wae_near_identity_init=false),
+    # (benchmarks/grid_from_scratch.py, 3 seeds, both with wae_near_identity_init=false),
     # 33.3 ± 1.7 % (True) against 67.2 ± 7.5 % (False) in distribution.
     wae_trains_thoughts: bool = False
     # How q_phi and p_psi start (the paper leaves it open). True (default): p_psi(q_phi(tau)) ~
@@ -61,11 +61,11 @@ class CRConfig(PI05Config):
     # when d_z >= D, a rank-d_z projection at pi0.5's D = 2048. False: PyTorch's Linear init, under
     # which tau_hat starts nearly constant (sample-dependent RMS 0.023 against tau's 0.60) and the
     # expert learns to act from the observation prefix before the interface carries anything:
-    # it then ignores z. Meta-World grid (benchmarks/metaworld_ablations.py, 3 seeds): a shuffled
+    # it then ignores z. Meta-World grid (benchmarks/grid_from_scratch.py, 3 seeds): a shuffled
     # z raises the held-out error 1.69x (student) / 1.63x (teacher) with True, 1.05x with False;
     # success 58.9 ± 6.3 % in distribution (False 67.2 ± 7.5, use_thoughts=false 54.4 ± 8.4),
     # 6.7 % under `position` (False 6.1, use_thoughts=false 6.1). From a pretrained base at
-    # d_z = 4 < D, where it is a rank-4 projection (benchmarks/metaworld_from_base.py, 3 paired
+    # d_z = 4 < D, where it is a rank-4 projection (benchmarks/grid_from_base.py, 3 paired
     # seeds): False is 2.8 points below True in distribution ([-5.2, -0.4]) and level under
     # position_widened 0.2 (+0.8, [-15.6, +17.3]).
     wae_near_identity_init: bool = True

@@ -5,7 +5,7 @@ The same observation keys and action space as LeRobot's `metaworld` env (`observ
 is honoured, the 4096² shadow map is switched off (~186 ms -> ~25 ms per step at 64 px), the
 episode limit is a field, and one LIBERO-PRO-style perturbation family is chosen by a field:
 
-- `none`: the training distribution (what `examples/record_metaworld.py` records);
+- `none`: the training distribution (what `benchmarks/record_metaworld.py` records);
 - `position`: object/goal start positions drawn outside the training range (see
   `metaworld_env.draw_outside`): every randomised coordinate outside at once, however small
   `position_margin`, so success falls off a cliff rather than grading;
