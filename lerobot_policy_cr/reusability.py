@@ -87,10 +87,10 @@ def reusability_losses(
         "shuffled": thoughts.code.roll(1, 0),
         "zero": torch.zeros_like(thoughts.code),
     }
-    model = policy.ensure_teacher().network if consumer == "teacher" else policy.model
+    act = policy.ensure_teacher() if consumer == "teacher" else policy.model.act_from_codes
 
-    def error(z: Tensor) -> float:
-        return sample.error(model.act_from_codes(observation, z, sample.x_t, sample.time)).mean().item()
+    def error(z: Tensor) -> float:  # each consumer with its own prefix pass
+        return sample.error(act(observation, z, sample.x_t, sample.time, None)).mean().item()
 
     return {name: error(z) for name, z in codes.items()}
 

@@ -465,10 +465,10 @@ def bare_array_type(call: Call, builder: Builder):
 # called. numpy's couple the decoder to private module paths, those the robot client's numpy writes:
 # numpy 2.x `numpy._core.*` (LeRobot 0.6.1 needs numpy >= 2.0, < 2.3; with 2.2.6, pickle.dumps of
 # np.zeros(3) names numpy._core.multiarray._reconstruct at protocol 4, numpy._core.numeric._frombuffer
-# at 5, of a numpy scalar numpy._core.multiarray.scalar), numpy 1.x the same under `numpy.core.*`.
-# A client whose numpy writes another path (1.x, or a numpy that renames `_core` again) is refused
-# naming it ("refused the global numpy.core.multiarray._reconstruct: ..."); accepting it is one more
-# key for the same builder, once its arguments and state are checked to be those the builder reads.
+# at 5, of a numpy scalar numpy._core.multiarray.scalar). numpy 1.x writes `numpy.core.*`, which is
+# not here: such a client, or one whose numpy renames `_core` again, is refused naming the path
+# ("refused the global numpy.core.multiarray._reconstruct: ..."); accepting it is one more key for
+# the same builder, once its arguments and state are checked to be those the builder reads.
 GLOBALS = {
     **dict.fromkeys(MESSAGES, message_instance),
     ("numpy", "dtype"): dtype_of,

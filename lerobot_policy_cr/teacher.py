@@ -46,10 +46,15 @@ class Teacher(nn.Module):
         )
 
     def forward(
-        self, observation: Observation, codes: Tensor, x_t: Tensor, time: Tensor, student_context: Context
+        self,
+        observation: Observation,
+        codes: Tensor,
+        x_t: Tensor,
+        time: Tensor,
+        student_context: Context | None,
     ) -> Tensor:
         """v_theta_bar(o, x, x_t, t; p_psi_bar(z)) (B, H, max_action_dim) for the student's codes z
-        (B, N, d_z): the teacher's own prefix (the student's, `student_context`, when
+        (B, N, d_z): the teacher's own prefix (the student's, `student_context`, when given and
         `shares_prefix`), the codes decoded by the teacher's decoder and committed, then its
         action expert (`CRModel.act_from_codes`)."""
         prefix = student_context if self.shares_prefix else None
