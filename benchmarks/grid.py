@@ -52,7 +52,7 @@ def key(row: Mapping, fields: Iterable[str]) -> tuple:
     )
 
 
-def rows(results: Path) -> list[dict]:
+def read_rows(results: Path) -> list[dict]:
     return (
         [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
         if results.exists()
@@ -73,7 +73,7 @@ def pending(results: Path, cells: Iterable[NamedTuple], **shared) -> list:
     if not cells:
         return []
     fields = (*cells[0]._fields, *shared)
-    done = {key(row, fields) for row in rows(results)}
+    done = {key(row, fields) for row in read_rows(results)}
     return [cell for cell in cells if (*cell, *shared.values()) not in done]
 
 

@@ -23,8 +23,18 @@ from pathlib import Path
 from typing import NamedTuple
 
 from benchmarks.grid import append, pending, set_up_environment
-from benchmarks.grid_from_scratch import SEEDS, VARIANTS, cell_row, graded_shifts, train_variant
-from benchmarks.metaworld import EVIDENCE, FROM_BASE_RESULTS, LATENT_CALIBRATION, TASKS
+from benchmarks.metaworld import (
+    EVIDENCE,
+    FROM_BASE_RESULTS,
+    LATENT_CALIBRATION,
+    SEEDS,
+    TASKS,
+    VARIANTS,
+    cell_row,
+    graded_shifts,
+    run_dir,
+    train_variant,
+)
 from benchmarks.train_base import trained_base
 
 # gemma_tiny's D = 64. The paper codes tau in R^2048 with d_z = 128, D/16; here D/16 = 4 ..
@@ -106,7 +116,7 @@ def run_cell(out, base, variant, seed, perturbation, strength, eval_seed, latent
     checkpoint, base_fields = base
     name = run_name(variant, latent_dim)
     trained = train_variant(out, name, seed, steps, variant_flags(variant, checkpoint, latent_dim))
-    eval_dir = out / f"{name}-seed{seed}" / f"eval-{perturbation}-{strength:g}-{eval_seed}"
+    eval_dir = run_dir(out, name, seed) / f"eval-{perturbation}-{strength:g}-{eval_seed}"
     row = cell_row(trained, eval_dir, variant, seed, perturbation, strength, episodes, eval_seed)
     return row | {
         "latent_dim": latent_dim if variant != "pi05_like" else None,

@@ -9,7 +9,7 @@ command again. Two grids:
 - `evidence` (EVIDENCE_RESULTS): `full` against `pi05_like` (π0.5 at our scale), trained with the
   same seed (the same data order) at one commit, at `none` and at the graded position shifts
   `STRENGTHS`, seed by seed; then the second tier (`SECOND_TIER`) at the same cells;
-- `ablations` (RESULTS): the ablation grid of issues 1-13, `none` and the ungraded families.
+- `ablations` (ABLATION_RESULTS): the ablation grid of issues 1-13, `none` and the ungraded families.
 Beside the rollouts, every trained checkpoint of the evidence grid gets, on expert episodes
 recorded at `none` and at each graded strength, its held-out flow-matching error (COMPANION) and,
 with thoughts, its error from another sample's z (EVIDENCE_REUSABILITY); no rollouts:
@@ -31,66 +31,37 @@ from typing import NamedTuple
 from benchmarks import grid
 from benchmarks.grid import Cell, append, git_commit, pending
 from benchmarks.metaworld import (
+    ABLATION_RESULTS,
     CALIBRATION,
     COMPANION,
     EVIDENCE,
     EVIDENCE_RESULTS,
     EVIDENCE_REUSABILITY,
-    RESULTS,
+    HELD_OUT_SEED,
     REUSABILITY,
+    SEEDS,
+    STRENGTHS,
     TASKS,
-    eval_flags,
-    success_fields,
-    train_flags,
+    VARIANTS,
+    cell_row,
+    graded_shifts,
+    run_dir,
+    train_commit,
+    train_variant,
+    variant_checkpoint,
 )
-from lerobot_policy_cr.envs.configuration_metaworld import GRADED
 
-VARIANTS = {
-    "full": [],
-    # π0.5 at our scale: CR with every CR part off (π0.5's expert, one attention block over H).
-    "pi05_like": ["--policy.use_thoughts=false", "--policy.use_chunk_causal_mask=false"],
-    "no_thoughts": ["--policy.use_thoughts=false"],
-    "no_gaussian_latent": ["--policy.use_gaussian_latent=false"],
-    "no_self_verification": ["--policy.use_self_verification=false"],
-    "no_chunk_causal_mask": ["--policy.use_chunk_causal_mask=false"],
-    # not an ablation: L_wae's gradient reaching the thoughts (the paper's objective read literally,
-    # the default before issue 13). Rows labelled "... (wae into tau)" were trained that way.
-    "wae_into_tau": ["--policy.wae_trains_thoughts=true"],
-    # not an ablation: issue 13's candidate, the action expert attending to the committed
-    # thoughts only (the observation reaches it through the reasoning prefix).
-    "thoughts_only_expert": ["--policy.expert_reads_prefix=false"],
-    # not an ablation: PyTorch's init of q_phi and p_psi (the default before issue 13's fix).
-    # Rows labelled "... (random wae init)" were trained that way too.
-    "random_wae_init": ["--policy.wae_near_identity_init=false"],
-}
-# The graded position family (`--env.perturbation=position_widened --env.strength=s`); strength 0
-# is `none`, draw for draw. Calibrated on seed 1 (CALIBRATION, 10 episodes per task): pi05_like
-# scored 53 / 40 / 37 / 30 / 27 / 10 % at s = 0 / 0.1 / 0.2 / 0.3 / 0.5 / 1, full 77 / 73 / 63 /
-# 50 / 37 / 17 %. So 0.2 is where pi05_like is nearest 35 % (the shift whose paired CI
-# sets the number of seeds), 0.5 is the middle of its fall and 1 is its floor.
-STRENGTHS = (0.2, 0.5, 1.0)
 SECOND_TIER = ("no_thoughts", "no_gaussian_latent", "random_wae_init")
 LEGACY = ("position", "object", "semantic", "task")  # ungraded: strength = ungraded_strength()
-SEEDS = tuple(range(1, 13))
 PAIRED_SEEDS = SEEDS[:6]  # the minimum; seeds 7-12 until the paired CI is within ±6 points
 OLD_SEEDS = SEEDS[:3]  # the ablation grid of issues 1-13
-HELD_OUT_SEED = 100_000  # the expert recordings use seeds 0 .. 1000·len(TASKS)
 HELD_OUT_EPISODES = 3  # per task, at every shift
-# The first episode seed of every cell of these grids. (It meets the expert recordings: the
-# second task's demos were recorded from seeds 1000 + try, so at `none` most of drawer-open's
-# evaluation starts are training starts; the graded shifts draw other starts from them. The
-# from-base grid evaluates away from every recording seed: grid_from_base.EVAL_SEEDS.)
-EVAL_SEED = 1000
 
 
 def ungraded_strength(perturbation: str) -> float:
     """The `strength` field of an ungraded family's rows: `position`'s margin (0.5), 1 for the
     others (their one setting); 0 is the training distribution (`none`)."""
     return 0.0 if perturbation == "none" else 0.5 if perturbation == "position" else 1.0
-
-
-def graded_shifts() -> list[tuple[str, float]]:
-    return [("none", 0.0)] + [("position_widened", s) for s in STRENGTHS]
 
 
 def evidence_cells() -> list[Cell]:
@@ -111,92 +82,28 @@ def ablation_cells() -> list[Cell]:
     ]
 
 
-GRIDS = {"evidence": (EVIDENCE_RESULTS, evidence_cells), "ablations": (RESULTS, ablation_cells)}
-
-
-def final_checkpoint(out: Path, variant: str, seed: int, steps: int) -> Path:
-    """Where a variant's training run saves its last step (complete once it exists)."""
-    return grid.final_checkpoint(out / f"{variant}-seed{seed}" / "train", steps)
-
-
-def train_commit(out: Path, variant: str, seed: int) -> str:
-    """The commit a variant's training run started at (`train_variant`)."""
-    return (out / f"{variant}-seed{seed}" / "train_commit").read_text().strip()
-
-
-def train_variant(
-    out: Path, variant: str, seed: int, steps: int, flags: list[str], save_freq: int | None = None
-) -> Path:
-    """The variant's checkpoint, trained on out/dataset with the main job's flags and `flags`
-    (`grid.train`: reused when complete, resumed when a run stopped half-way; checkpoints every
-    `save_freq` steps, default half the run). The commit it was trained at is kept beside it
-    (`train_commit`), for the rows to name."""
-    run = out / f"{variant}-seed{seed}"
-    main_flags = train_flags(out / "dataset", run / "train", steps, seed, save_freq=save_freq or steps // 2)
-    return grid.train(run / "train", [*main_flags, *flags], steps, commit_file=run / "train_commit")
-
-
-def evaluate(
-    checkpoint: Path,
-    eval_dir: Path,
-    perturbation: str,
-    strength: float,
-    episodes: int,
-    eval_seed: int,
-    tasks: tuple[str, ...] = tuple(TASKS.split(",")),
-) -> dict:
-    """One stock lerobot-eval over `tasks` (the grid's three; episode seeds from `eval_seed`, the
-    same for every cell of a grid; `grid.evaluate`); the row's success fields, each episode's
-    success included (cells pair episode by episode)."""
-    flags = eval_flags(checkpoint, eval_dir, ",".join(tasks), perturbation, episodes, episodes, eval_seed)
-    strength_flags = [f"--env.strength={strength}"] if perturbation in GRADED else []
-    info, seconds = grid.evaluate(eval_dir, [*flags, *strength_flags])
-    return {**success_fields(info), "episodes_per_task": episodes, "eval_seconds": round(seconds)}
-
-
-def cell_row(
-    checkpoint: Path,
-    eval_dir: Path,
-    variant: str,
-    seed: int,
-    perturbation: str,
-    strength,
-    episodes,
-    eval_seed: int = EVAL_SEED,
-):
-    """Evaluate a trained checkpoint and return the row: the cell, its success fields, the commit
-    the checkpoint was trained at (`train_variant`) and the commit evaluating it."""
-    return {
-        "variant": variant,
-        "seed": seed,
-        "perturbation": perturbation,
-        "strength": strength,
-        "eval_seed": eval_seed,
-        **evaluate(checkpoint, eval_dir, perturbation, strength, episodes, eval_seed),
-        "train_commit": (eval_dir.parent / "train_commit").read_text().strip(),
-        "commit": git_commit(),
-    }
+GRIDS = {"evidence": (EVIDENCE_RESULTS, evidence_cells), "ablations": (ABLATION_RESULTS, ablation_cells)}
 
 
 def run_cell(
     out: Path, variant: str, seed: int, perturbation: str, strength: float, steps: int, episodes: int
 ) -> dict:
     checkpoint = train_variant(out, variant, seed, steps, VARIANTS[variant])
-    eval_dir = out / f"{variant}-seed{seed}" / f"eval-{perturbation}-{strength:g}"
+    eval_dir = run_dir(out, variant, seed) / f"eval-{perturbation}-{strength:g}"
     row = cell_row(checkpoint, eval_dir, variant, seed, perturbation, strength, episodes)
     return row | {"train_steps": steps, "train_flags": VARIANTS[variant]}
 
 
 def calibrate(out: Path, steps: int, episodes: int, variants: list[str], seeds: list[int], strengths) -> None:
     """Eval only: each trained checkpoint of `variants` x `seeds` at each graded strength, rows
-    appended to CALIBRATION (same fields as RESULTS), to choose `STRENGTHS`."""
+    appended to CALIBRATION (same fields as the grids' rows), to choose `STRENGTHS`."""
     cells = (Cell(v, s, "position_widened", x) for v in variants for s in seeds for x in strengths)
     for variant, seed, perturbation, strength in pending(CALIBRATION, cells, episodes_per_task=episodes):
-        final = final_checkpoint(out, variant, seed, steps)
+        final = variant_checkpoint(out, variant, seed, steps)
         if not final.exists():
             print(f"calibrate: {variant} seed {seed} is not trained ({final}): skipped", flush=True)
             continue
-        eval_dir = out / f"{variant}-seed{seed}" / f"calibrate-{strength:g}"
+        eval_dir = run_dir(out, variant, seed) / f"calibrate-{strength:g}"
         row = cell_row(final, eval_dir, variant, seed, perturbation, strength, episodes)
         append(CALIBRATION, row)
         print(f"calibrate {variant} seed {seed} s={strength}: {row['overall_success']:.1f}%", flush=True)
@@ -226,11 +133,12 @@ def score_companion(out: Path, steps: int, variants: list[str], seeds: list[int]
 
     cells = (Cell(v, s, *shift) for v in variants for s in seeds for shift in graded_shifts())
     for cell in pending(COMPANION, cells):
-        final = final_checkpoint(out, cell.variant, cell.seed, steps)
+        final = variant_checkpoint(out, cell.variant, cell.seed, steps)
         if not final.exists():
             continue
         error = flow_matching_scores(str(final), str(held_out_root(out, cell.strength)), 8, 32)
-        append(COMPANION, {**cell._asdict(), "fm_error": error, "train_commit": train_commit(out, *cell[:2]),
+        trained_at = train_commit(run_dir(out, *cell[:2]))
+        append(COMPANION, {**cell._asdict(), "fm_error": error, "train_commit": trained_at,
                            "commit": git_commit()})  # fmt: skip
         print(f"companion {cell.variant} seed {cell.seed} s={cell.strength}: {error:.4f}", flush=True)
 
@@ -253,7 +161,7 @@ def score_reusability(
 
     for variant in variants:
         for seed in seeds:
-            final = final_checkpoint(out, variant, seed, steps)
+            final = variant_checkpoint(out, variant, seed, steps)
             if not final.exists():
                 continue
             consumers = consumers_of(PreTrainedConfig.from_pretrained(final))
@@ -263,7 +171,8 @@ def score_reusability(
                     str(final), str(held_out_root(out, cell.strength)), 8, 32, cell.consumer
                 )
                 fields = {k: v for k, v in cell._asdict().items() if k != "consumer"}
-                append(results, {**fields, **scores, "train_commit": train_commit(out, variant, seed),
+                trained_at = train_commit(run_dir(out, variant, seed))
+                append(results, {**fields, **scores, "train_commit": trained_at,
                                  "commit": git_commit()})  # fmt: skip
                 print(f"reusability {variant} seed {seed} s={cell.strength}: {scores}", flush=True)
 
@@ -328,7 +237,9 @@ def main():
     )
     parser.add_argument("--calibrate", action="store_true", help="eval trained checkpoints at --strengths")
     parser.add_argument("--strengths", default="0.05,0.1,0.2,0.3,0.5", help="with --calibrate")
-    parser.add_argument("--report", action="store_true", help="render the tables and plots from RESULTS")
+    parser.add_argument(
+        "--report", action="store_true", help="render the tables and plots from the results files"
+    )
     parser.add_argument(
         "--pending", action="store_true", help="list the --grid's cells still to run, run none"
     )

@@ -1,10 +1,14 @@
 """The Meta-World setting that the main job (examples/metaworld_main.py) and the grids share: the
 tasks, the lerobot-train and lerobot-eval flags of the tiny CR, what a row reads from an
-evaluation, the success table, and the committed results files of the grids."""
+evaluation, the success table, the committed results files of the grids; and what the grids
+(grid_from_scratch.py, train_base.py, grid_from_base.py) and probe_reasoning.py share: the variants,
+seeds and graded shifts, and training a variant and evaluating it at a cell."""
 
 from pathlib import Path
 
-from benchmarks.grid import RESULTS_DIR
+from benchmarks import grid
+from benchmarks.grid import RESULTS_DIR, git_commit
+from lerobot_policy_cr.envs.configuration_metaworld import GRADED
 
 TASKS = "window-open-v3,drawer-open-v3,button-press-v3"
 # Meta-World's actions are bounded in [-1, 1]: MIN_MAX is exact for them (see record_metaworld.py).
@@ -12,7 +16,7 @@ NORMALIZATION = '{"VISUAL": "IDENTITY", "STATE": "MEAN_STD", "ACTION": "MIN_MAX"
 
 # The results files of the grids (grid_from_scratch.py, train_base.py, grid_from_base.py), which
 # render_grids.py reads.
-RESULTS = RESULTS_DIR / "metaworld_ablations.jsonl"
+ABLATION_RESULTS = RESULTS_DIR / "metaworld_ablations.jsonl"
 EVIDENCE_RESULTS = RESULTS_DIR / "metaworld_evidence.jsonl"
 CALIBRATION = RESULTS_DIR / "shift_calibration.jsonl"
 REUSABILITY = RESULTS_DIR / "metaworld_reusability.jsonl"
@@ -100,3 +104,110 @@ def success_table(results: dict[str, dict[str, float]]) -> str:
     means = [sum(results[p].values()) / len(results[p]) for p in perturbations]
     lines.append("| **mean** | " + " | ".join(f"**{m:.0f}**" for m in means) + " |")
     return "\n".join(lines)
+
+
+VARIANTS = {
+    "full": [],
+    # π0.5 at our scale: CR with every CR part off (π0.5's expert, one attention block over H).
+    "pi05_like": ["--policy.use_thoughts=false", "--policy.use_chunk_causal_mask=false"],
+    "no_thoughts": ["--policy.use_thoughts=false"],
+    "no_gaussian_latent": ["--policy.use_gaussian_latent=false"],
+    "no_self_verification": ["--policy.use_self_verification=false"],
+    "no_chunk_causal_mask": ["--policy.use_chunk_causal_mask=false"],
+    # not an ablation: L_wae's gradient reaching the thoughts (the paper's objective read literally,
+    # the default before issue 13). Rows labelled "... (wae into tau)" were trained that way.
+    "wae_into_tau": ["--policy.wae_trains_thoughts=true"],
+    # not an ablation: issue 13's candidate, the action expert attending to the committed
+    # thoughts only (the observation reaches it through the reasoning prefix).
+    "thoughts_only_expert": ["--policy.expert_reads_prefix=false"],
+    # not an ablation: PyTorch's init of q_phi and p_psi (the default before issue 13's fix).
+    # Rows labelled "... (random wae init)" were trained that way too.
+    "random_wae_init": ["--policy.wae_near_identity_init=false"],
+}
+# The graded position family (`--env.perturbation=position_widened --env.strength=s`); strength 0
+# is `none`, draw for draw. Calibrated on seed 1 (CALIBRATION, 10 episodes per task): pi05_like
+# scored 53 / 40 / 37 / 30 / 27 / 10 % at s = 0 / 0.1 / 0.2 / 0.3 / 0.5 / 1, full 77 / 73 / 63 /
+# 50 / 37 / 17 %. So 0.2 is where pi05_like is nearest 35 % (the shift whose paired CI
+# sets the number of seeds), 0.5 is the middle of its fall and 1 is its floor.
+STRENGTHS = (0.2, 0.5, 1.0)
+SEEDS = tuple(range(1, 13))
+HELD_OUT_SEED = 100_000  # the expert recordings use seeds 0 .. 1000·len(TASKS)
+# The first episode seed of every cell of these grids. (It meets the expert recordings: the
+# second task's demos were recorded from seeds 1000 + try, so at `none` most of drawer-open's
+# evaluation starts are training starts; the graded shifts draw other starts from them. The
+# from-base grid evaluates away from every recording seed: grid_from_base.EVAL_SEEDS.)
+EVAL_SEED = 1000
+
+
+def graded_shifts() -> list[tuple[str, float]]:
+    return [("none", 0.0)] + [("position_widened", s) for s in STRENGTHS]
+
+
+def run_dir(out: Path, variant: str, seed: int) -> Path:
+    """A variant's training run (`train`) and its evaluations (one directory per cell)."""
+    return out / f"{variant}-seed{seed}"
+
+
+def variant_checkpoint(out: Path, variant: str, seed: int, steps: int) -> Path:
+    """Where a variant's training run saves its last step (complete once it exists)."""
+    return grid.final_checkpoint(run_dir(out, variant, seed) / "train", steps)
+
+
+def train_commit(run: Path) -> str:
+    """The commit the training run in `run` (`run_dir`) started at (`train_variant`)."""
+    return (run / "train_commit").read_text().strip()
+
+
+def train_variant(
+    out: Path, variant: str, seed: int, steps: int, flags: list[str], save_freq: int | None = None
+) -> Path:
+    """The variant's checkpoint, trained on out/dataset with the main job's flags and `flags`
+    (`grid.train`: reused when complete, resumed when a run stopped half-way; checkpoints every
+    `save_freq` steps, default half the run). The commit it was trained at is kept beside it
+    (`train_commit`), for the rows to name."""
+    run = run_dir(out, variant, seed)
+    main_flags = train_flags(out / "dataset", run / "train", steps, seed, save_freq=save_freq or steps // 2)
+    return grid.train(run / "train", [*main_flags, *flags], steps, commit_file=run / "train_commit")
+
+
+def evaluate_cell(
+    checkpoint: Path,
+    eval_dir: Path,
+    perturbation: str,
+    strength: float,
+    episodes: int,
+    eval_seed: int,
+    tasks: tuple[str, ...] = tuple(TASKS.split(",")),
+) -> dict:
+    """One stock lerobot-eval over `tasks` (the grid's three; episode seeds from `eval_seed`, the
+    same for every cell of a grid; `grid.evaluate`); the row's success fields, each episode's
+    success included (cells pair episode by episode)."""
+    flags = eval_flags(checkpoint, eval_dir, ",".join(tasks), perturbation, episodes, episodes, eval_seed)
+    strength_flags = [f"--env.strength={strength}"] if perturbation in GRADED else []
+    info, seconds = grid.evaluate(eval_dir, [*flags, *strength_flags])
+    return {**success_fields(info), "episodes_per_task": episodes, "eval_seconds": round(seconds)}
+
+
+def cell_row(
+    checkpoint: Path,
+    eval_dir: Path,
+    variant: str,
+    seed: int,
+    perturbation: str,
+    strength,
+    episodes,
+    eval_seed: int = EVAL_SEED,
+):
+    """Evaluate a trained checkpoint in eval_dir (inside its `run_dir`) and return the row: the
+    cell, its success fields, the commit the checkpoint was trained at (`train_commit`) and the
+    commit evaluating it."""
+    return {
+        "variant": variant,
+        "seed": seed,
+        "perturbation": perturbation,
+        "strength": strength,
+        "eval_seed": eval_seed,
+        **evaluate_cell(checkpoint, eval_dir, perturbation, strength, episodes, eval_seed),
+        "train_commit": train_commit(eval_dir.parent),
+        "commit": git_commit(),
+    }

@@ -29,8 +29,7 @@ import draccus
 import torch
 
 from benchmarks.grid import set_up_environment
-from benchmarks.grid_from_scratch import HELD_OUT_SEED  # other seeds than the training data's
-from benchmarks.metaworld import TASKS, train_flags
+from benchmarks.metaworld import HELD_OUT_SEED, TASKS, train_flags  # HELD_OUT_SEED: not the training data's
 
 
 def gradient_norms(policy, losses: dict, weights: dict) -> dict[str, dict[str, float]]:

@@ -21,9 +21,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 from scipy import stats
 
-from benchmarks.grid import FIRST_BASE, base_of, write_section
-from benchmarks.grid import rows as read_rows
+from benchmarks.grid import FIRST_BASE, base_of, read_rows, write_section
 from benchmarks.metaworld import (
+    ABLATION_RESULTS,
     BASE_RESULTS,
     CALIBRATION,
     COMPANION,
@@ -32,7 +32,6 @@ from benchmarks.metaworld import (
     EVIDENCE_REUSABILITY,
     FROM_BASE_RESULTS,
     LATENT_CALIBRATION,
-    RESULTS,
     REUSABILITY,
 )
 from lerobot_policy_cr.envs.configuration_metaworld import GRADED
@@ -432,8 +431,8 @@ def render_all(readme: Path = README, root_readme: Path = ROOT_README) -> str:
         put("latent_calibration", success_table(rows))
     if CALIBRATION.exists():
         put("calibration", success_table(read_rows(CALIBRATION)))
-    rows = read_rows(RESULTS)
-    ablation_plot(rows, RESULTS.with_suffix(".png"))
+    rows = read_rows(ABLATION_RESULTS)
+    ablation_plot(rows, ABLATION_RESULTS.with_suffix(".png"))
     put("ablations", success_table(rows))
     put("reusability", render_reusability())
     return "\n\n".join(written)

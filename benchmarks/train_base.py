@@ -36,8 +36,17 @@ from pathlib import Path
 from typing import NamedTuple
 
 from benchmarks.grid import ROOT, append, git_commit, pending, set_up_environment
-from benchmarks.grid_from_scratch import EVAL_SEED, VARIANTS, evaluate, final_checkpoint, train_variant
-from benchmarks.metaworld import BASE_RESULTS, TASKS
+from benchmarks.metaworld import (
+    BASE_RESULTS,
+    EVAL_SEED,
+    TASKS,
+    VARIANTS,
+    evaluate_cell,
+    run_dir,
+    train_commit,
+    train_variant,
+    variant_checkpoint,
+)
 
 BASE_TASKS = (
     "reach-v3", "push-v3", "door-open-v3", "door-close-v3", "button-press-topdown-v3", "handle-press-v3",
@@ -55,7 +64,7 @@ BASE_DIR = ROOT / "benchmarks" / "base"  # the committed base: what --policy.pre
 
 def base_checkpoint(out: Path, steps: int = BASE_STEPS) -> Path:
     """The training run's final checkpoint under `out`."""
-    return final_checkpoint(out, BASE_VARIANT, BASE_SEED, steps)
+    return variant_checkpoint(out, BASE_VARIANT, BASE_SEED, steps)
 
 
 def weights_hash(checkpoint: Path) -> str:
@@ -78,7 +87,7 @@ def publish_base(out: Path, steps: int) -> None:
     for file in checkpoint.iterdir():
         if file.name != "train_config.json":
             shutil.copy2(file, BASE_DIR / file.name)
-    commit = (out / f"{BASE_VARIANT}-seed{BASE_SEED}" / "train_commit").read_text().strip()
+    commit = train_commit(run_dir(out, BASE_VARIANT, BASE_SEED))
     provenance = {"train_commit": commit, "train_steps": steps, "tasks": list(BASE_TASKS),
                   "record_seed": RECORD_SEED, "train_flags": VARIANTS[BASE_VARIANT]}  # fmt: skip
     (BASE_DIR / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")
@@ -120,7 +129,7 @@ def evaluate_base(out: Path, episodes: int) -> None:
     steps = json.loads((checkpoint / "provenance.json").read_text())["train_steps"]
     cells = (BaseTask(task) for task in BASE_TASKS)
     for (task,) in pending(BASE_RESULTS, cells, base=base["sha256"], episodes=episodes):
-        success = evaluate(checkpoint, out / "base-eval" / f"{task}-{base['sha256']}", "none", 0.0, episodes,
+        success = evaluate_cell(checkpoint, out / "base-eval" / f"{task}-{base['sha256']}", "none", 0.0, episodes,
                            EVAL_SEED, (task,))["success"][task]  # fmt: skip
         append(BASE_RESULTS, {"task": task, "success": success, "episodes": episodes,
                               "train_steps": steps, "train_flags": VARIANTS[BASE_VARIANT],
