@@ -11,6 +11,7 @@ are not resampled, so the interval is over training seeds only).
     python -m benchmarks.render_grids    # or: python -m benchmarks.grid_from_scratch --report
 """
 
+import argparse
 from collections import defaultdict
 from pathlib import Path
 
@@ -438,5 +439,12 @@ def render_all(readme: Path = README, root_readme: Path = ROOT_README) -> str:
     return "\n\n".join(written)
 
 
-if __name__ == "__main__":
+def main():
+    argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    ).parse_args()
     print(render_all())
+
+
+if __name__ == "__main__":
+    main()
