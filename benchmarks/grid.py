@@ -6,7 +6,8 @@ that produced it. A cell is a named tuple whose field names are the fields of it
 it (`Cell`, or a grid's own): a row holds a cell when its values of those fields (`key`) are the
 cell's, so `pending` gives the cells no row holds yet and a stopped grid continues where it
 stopped. The runners reuse what a run finished: `train` a run whose final step is saved (and
-resumes one that stopped half-way), `evaluate` an evaluation of the same flags.
+resumes one that stopped half-way), `evaluate` an evaluation of the same flags and the same
+checkpoint weights (a checkpoint retrained at the same path is evaluated afresh).
 """
 
 import json
@@ -123,24 +124,41 @@ def train(train_dir: Path, flags: list[str], steps: int, commit_file: Path | Non
     return checkpoint
 
 
-EVAL_RUN = "lerobot_eval_run.json"  # beside eval_info.json: the flags of the run and its seconds
+EVAL_RUN = "lerobot_eval_run.json"  # beside eval_info.json: the flags, the checkpoint, the seconds
+WEIGHTS = ("model.safetensors", "adapter_model.safetensors")  # a policy's weights, or a LoRA's
+
+
+def checkpoint_identity(flags: Iterable[str]) -> dict | None:
+    """What tells the checkpoint of `--policy.path` from one saved before it at the same path: the
+    size and mtime of its weights file (WEIGHTS: whichever it holds), cheap at any size. None for
+    a path holding none (a Hub id: its revision is the Hub's)."""
+    path = next((flag.split("=", 1)[1] for flag in flags if flag.startswith("--policy.path=")), None)
+    for name in WEIGHTS if path is not None else ():
+        if (weights := Path(path) / name).exists():
+            stat = weights.stat()
+            return {"weights": name, "size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
+    return None
 
 
 def evaluate(eval_dir: Path, flags: list[str], writes: Iterable[Path] = ()) -> tuple[dict, float]:
     """eval_info.json of stock lerobot-eval with `flags` (whose output_dir is eval_dir) and the
-    seconds the run took: read back when eval_dir holds a finished run of the same flags, else
-    run afresh in an emptied eval_dir, the files outside it that the run appends to (`writes`)
+    seconds the run took: read back when eval_dir holds a finished run of the same flags and the
+    same checkpoint (`checkpoint_identity`: a run recorded without it is not reused), else run
+    afresh in an emptied eval_dir, the files outside it that the run appends to (`writes`)
     removed first."""
     info, run = eval_dir / "eval_info.json", eval_dir / EVAL_RUN
-    if info.exists() and run.exists() and json.loads(run.read_text())["flags"] == list(flags):
-        return json.loads(info.read_text()), json.loads(run.read_text())["seconds"]
+    checkpoint = checkpoint_identity(flags)
+    if info.exists() and run.exists():
+        done = json.loads(run.read_text())
+        if done["flags"] == list(flags) and "checkpoint" in done and done["checkpoint"] == checkpoint:
+            return json.loads(info.read_text()), done["seconds"]
     shutil.rmtree(eval_dir, ignore_errors=True)
     for path in writes:
         path.unlink(missing_ok=True)
     start = time.time()
     lerobot("lerobot-eval", *flags)
     seconds = time.time() - start
-    run.write_text(json.dumps({"flags": list(flags), "seconds": seconds}) + "\n")
+    run.write_text(json.dumps({"flags": list(flags), "checkpoint": checkpoint, "seconds": seconds}) + "\n")
     return json.loads(info.read_text()), seconds
 
 
