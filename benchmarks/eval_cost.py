@@ -6,7 +6,9 @@ costs about 3 × 150 × batch env steps (physics and the 64 px render of each ob
 3 × ceil(150 / n_action_steps) policy calls at that batch, plus process start (imports, plugin
 registration), env construction and the first reset. This script times each part in this
 process, one core, and prints the sum beside a real lerobot-eval of the same cell, so that what
-is neither env physics nor the policy shows as the difference.
+is neither env physics nor the policy shows as the difference. Unlike the grids, it leaves the Hub
+as the caller set it (`set_up_environment(offline=False)`), as it always did: what the checkpoint
+loads beside its own directory (a tokenizer, a pretrained path) may come from there.
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python -m benchmarks.eval_cost <checkpoint> [--episodes 20] [--real]
 """
@@ -91,7 +93,8 @@ def main():
     parser.add_argument("--episodes", type=int, default=20, help="per task; also the env batch")
     parser.add_argument("--real", action="store_true", help="also run the cell's lerobot-eval and time it")
     args = parser.parse_args()
-    set_up_environment(render_threads=None)  # the cell's cost under the caller's LP_NUM_THREADS
+    # the cell's cost under the caller's LP_NUM_THREADS; the Hub as the caller set it (docstring)
+    set_up_environment(render_threads=None, offline=False)
     tasks = TASKS.split(",")
     batch, limit = args.episodes, 150
     config = json.loads((args.checkpoint / "config.json").read_text())

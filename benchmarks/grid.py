@@ -84,13 +84,15 @@ def git_commit() -> str:
     ).stdout.strip()
 
 
-def set_up_environment(render_threads: int | None = 1) -> None:
+def set_up_environment(render_threads: int | None = 1, offline: bool = True) -> None:
     """What a grid process needs before it renders or loads anything, unless the caller set it:
-    MuJoCo's headless renderer (EGL), the Hub off (everything is local) and `render_threads`
+    MuJoCo's headless renderer (EGL), the Hub off when `offline` (a grid's files are all local)
+    and `render_threads`
     threads per context of Mesa's software renderer (`LP_NUM_THREADS`: one is faster beside a
     second grid process, benchmarks/README.md "What a cell costs"; None leaves Mesa's default)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    if offline:
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")
     if render_threads is not None:
         os.environ.setdefault("LP_NUM_THREADS", str(render_threads))
 
