@@ -20,7 +20,7 @@ use_thoughts=false and use_chunk_causal_mask=false, whose modules are exactly π
 tests check key and shape parity at the π0.5 sizes).
 With `--compile` both models run eager and compiled (`compile_model=true`: CR's training pass,
 teacher pass and sampler; π0.5's `forward` and `sample_actions` wrapped as LeRobot's `PI05Pytorch`
-wraps them, both traced by `modeling_cr.compiled`), inference at batch 1 and a training step,
+wraps them, both traced by `compiling.compiled`), inference at batch 1 and a training step,
 each pair timed in turns; the first call compiles. It does so in each of the three fine-tuning recipes (`RECIPES`: full, expert-only with
 `train_expert_only=true`, LoRA at LeRobot's default targets and rank), both models alike.
 Writes the table to stdout and everything to --output (JSON, default results/benchmark.json,
@@ -46,7 +46,8 @@ from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, PI05Po
 from benchmarks.grid import RESULTS_DIR, ROOT
 from lerobot_policy_cr import CRConfig
 from lerobot_policy_cr.adapters import add_adapter, default_targets
-from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy, compiled
+from lerobot_policy_cr.compiling import compiled
+from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy
 
 SIZES = {  # variant, image px, prompt tokens
     "tiny": ("gemma_tiny", 32, 48),
@@ -128,6 +129,13 @@ class Pi05Baseline:
             self.sample_actions = compiled(self.sample_actions, config.compile_mode)
         self.optimizer = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=1e-5)
 
+    def inputs(self, batch: dict) -> tuple:
+        """What `forward` and `sample_actions` take from a batch: the images and their masks (π0.5's
+        own image preprocessing, as PI05Policy runs it) and the prompt's tokens and mask."""
+        images, masks = PI05Policy._preprocess_images(self, batch)
+        language = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+        return images, masks, *language
+
     def add_lora(self) -> None:
         """π0.5's default LoRA targets at LeRobot's default rank, the rest frozen."""
         from peft import LoraConfig
@@ -206,7 +214,7 @@ def build(model: str, config: CRConfig, lora: bool = False):
     return runner
 
 
-def _sync(device):
+def sync(device):
     if device == "cuda":
         torch.cuda.synchronize()
 
@@ -221,10 +229,10 @@ def interleaved_times(closures: dict, warmup: int, repeats: int, device: str) ->
     times = {name: [] for name in names}
     for r in range(repeats):
         for name in names[r % len(names) :] + names[: r % len(names)]:
-            _sync(device)
+            sync(device)
             start = time.perf_counter()
             closures[name]()
-            _sync(device)
+            sync(device)
             times[name].append(time.perf_counter() - start)
     return times
 
@@ -238,12 +246,7 @@ def steps(model: str, runner, config: CRConfig, train_batch: int):
     train = make_batch(config, train_batch)
     infer = make_batch(config, 1)
     if model == "pi05":
-
-        def to_inputs(b):  # π0.5's own image preprocessing, as PI05Policy runs it
-            images, masks = PI05Policy._preprocess_images(runner, b)
-            return images, masks, b["observation.language.tokens"], b["observation.language.attention_mask"]
-
-        train_inputs, infer_inputs = to_inputs(train), to_inputs(infer)
+        train_inputs, infer_inputs = runner.inputs(train), runner.inputs(infer)
         actions = runner.model.action_in_proj.weight.new_zeros(
             train_batch, config.chunk_size, config.max_action_dim
         )
@@ -409,10 +412,10 @@ class PassCounter:
 
     def _timed(self, forward):
         def timed(*args, **kwargs):
-            _sync(self.device)
+            sync(self.device)
             start = time.perf_counter()
             out = forward(*args, **kwargs)
-            _sync(self.device)
+            sync(self.device)
             self.durations.append(time.perf_counter() - start)
             return out
 
@@ -423,10 +426,10 @@ class PassCounter:
         runs, total = [], []
         for _ in range(repeats):
             self.durations = []
-            _sync(self.device)
+            sync(self.device)
             start = time.perf_counter()
             fn()
-            _sync(self.device)
+            sync(self.device)
             total.append(time.perf_counter() - start)
             runs.append(self.durations)
         return {

@@ -30,7 +30,8 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.cost_cr import _sync
+from benchmarks.cost_cr import sync
+from benchmarks.grid import RESULTS_DIR
 from benchmarks.memory_cr import (
     INFERENCE,
     MODELS,
@@ -42,7 +43,7 @@ from benchmarks.memory_cr import (
     training_step,
 )
 
-MEMORY = Path(__file__).with_name("results") / "memory.json"
+MEMORY = RESULTS_DIR / "memory.json"
 GIB = 2**30
 
 
@@ -103,10 +104,10 @@ def training_peak(model: str, size: str, recipe: str, batch: int, device: str) -
     step()  # warm-up: AdamW state, CR's teacher
     before = ema_values(module.teacher.ema) if model == "cr" and recipe == "full fine-tune" else None
     if device == "cuda":
-        _sync(device)
+        sync(device)
         torch.cuda.reset_peak_memory_stats()
         step()
-        _sync(device)
+        sync(device)
         peak = torch.cuda.max_memory_allocated()
     else:
         _, peak = counted_step(runner, module, data, step)
@@ -130,10 +131,10 @@ def latency(
     for _ in range(repeats + 1):  # the first call compiles (and warms up): not timed
         if model == "cr":
             module.reset()  # select_action then computes a new chunk
-        _sync(device)
+        sync(device)
         start = time.perf_counter()
         call()
-        _sync(device)
+        sync(device)
         times.append(time.perf_counter() - start)
     return statistics.median(times[1:]), len(sampled) / len(times)
 
@@ -147,7 +148,7 @@ def main():
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=10, help="timed inference calls per cell")
     parser.add_argument("--compile-mode", default="default", help="'none' skips the compiled latencies")
-    parser.add_argument("--output", default=str(Path(__file__).with_name("results") / "gpu_check.json"))
+    parser.add_argument("--output", default=str(RESULTS_DIR / "gpu_check.json"))
     args = parser.parse_args()
     if args.device == "cuda" and not torch.cuda.is_available():
         parser.error(

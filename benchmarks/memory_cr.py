@@ -32,7 +32,6 @@ import weakref
 from pathlib import Path
 
 import torch
-from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 from peft import LoraConfig
 from torch.nn.functional import pad
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -40,7 +39,7 @@ from torch.utils._pytree import tree_map_only
 from torch.utils.weak import WeakIdKeyDictionary
 
 from benchmarks.cost_cr import CRRunner, Pi05Baseline, cr_config, make_batch
-from benchmarks.grid import write_section
+from benchmarks.grid import RESULTS_DIR, write_section
 from lerobot_policy_cr.adapters import add_adapter, default_targets
 from lerobot_policy_cr.modeling_cr import CRModel
 
@@ -134,10 +133,8 @@ def training_step(model: str, runner, config, batch_size: int):
         return batch, lambda: runner.train_step(batch)
 
     def step():
-        images, masks = PI05Policy._preprocess_images(runner, batch)
-        language = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
         actions = pad(batch["action"], (0, config.max_action_dim - batch["action"].shape[-1]))
-        runner.train_step((images, masks, *language), actions)
+        runner.train_step(runner.inputs(batch), actions)
 
     return batch, step
 
@@ -151,9 +148,7 @@ def inference_call(model: str, runner, config):
 
     @torch.no_grad()
     def call():
-        images, masks = PI05Policy._preprocess_images(runner, batch)
-        language = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
-        runner.infer((images, masks, *language))
+        runner.infer(runner.inputs(batch))
 
     return batch, call
 
@@ -237,7 +232,7 @@ def main():
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--output", default=str(Path(__file__).with_name("results") / "memory.json"))
+    parser.add_argument("--output", default=str(RESULTS_DIR / "memory.json"))
     parser.add_argument("--fresh", action="store_true", help="recount every cell (default: reuse --output's)")
     args = parser.parse_args()
     output = Path(args.output)
