@@ -1,4 +1,6 @@
-"""The main job: CR learns Meta-World tasks from scripted experts, offline, on a CPU (~12 min on 2 cores).
+"""The main job: CR learns Meta-World tasks from scripted experts, offline, on a CPU (~15 min, 2 cores).
+
+Measured: 14 min on a fresh clone, 2 cores.
 
 1. record expert episodes of a few tasks (benchmarks/record_metaworld.py),
 2. train a tiny CR with stock `lerobot-train --policy.type=cr`,

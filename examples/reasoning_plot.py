@@ -4,7 +4,7 @@ Each file holds one JSON line per action horizon, {"episode", "call", "codes": (
 A trajectory is one rollout's sequence of codes (all N slots concatenated per horizon). One PCA is
 fitted on every point of every file, so the panels share axes; points are coloured by time.
 
-    python examples/reasoning_plot.py out.png none=outputs/metaworld/reasoning/none.jsonl \\
+    python -m examples.reasoning_plot out.png none=outputs/metaworld/reasoning/none.jsonl \\
         semantic=outputs/metaworld/reasoning/semantic.jsonl
 """
 

@@ -142,8 +142,7 @@ def test_the_grid_runs_resumably_and_renders_the_paper_table(libero_checkpoint, 
 
 @pytest.mark.slow
 def test_the_scripted_expert_records_a_successful_libero_object_episode(tmp_path):
-    sys.path.insert(0, str(EXAMPLES / "libero"))
-    from record_libero_object import record
+    from examples.libero.record_libero_object import record
 
     dataset, success = record(tmp_path / "dataset", episodes=1, task_ids=[0], image_size=32)
     assert success == {0: 1.0} and dataset.num_episodes == 1

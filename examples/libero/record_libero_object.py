@@ -14,19 +14,17 @@ close on nothing, the box lies flat and its yaw is not matched). Below the 50 % 
 for recording a training set; aligning the gripper's yaw with the object's quaternion and a
 per-object grasp height are the next steps.
 
-    MUJOCO_GL=egl python examples/libero/record_libero_object.py --root outputs/libero/dataset --episodes 3
+    MUJOCO_GL=egl python -m examples.libero.record_libero_object --root outputs/libero/dataset --episodes 3
 """
 
 import argparse
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
 from lerobot.envs.factory import make_env, make_env_config
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from make_env_dataset import EnvRecorder
+from examples.make_env_dataset import EnvRecorder
 
 SUITE = "libero_object"
 GAIN = 12.0  # action per metre of position error (OSC deltas are clipped to [-1, 1])
