@@ -8,6 +8,12 @@ cell's, so `pending` gives the cells no row holds yet and a stopped grid continu
 stopped. The runners reuse what a run finished: `train` a run whose final step is saved (and
 resumes one that stopped half-way), `evaluate` an evaluation of the same flags and the same
 checkpoint weights (a checkpoint retrained at the same path is evaluated afresh).
+
+The cost scripts' reports (results/memory.json of memory_cr.py, benchmark.json and compile.json of
+cost_cr.py, gpu_check.json) are one JSON object each, not rows: memory_cr.py resumes by the `cell`
+list each of its rows holds, (size, recipe, batch, model, meta), and rewrites the whole report with
+its summary and tables (gpu_check.py reads its rows by that list), so it does not append rows for
+`pending`.
 """
 
 import json
