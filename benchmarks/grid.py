@@ -43,7 +43,7 @@ class Cell(NamedTuple):
 
 
 def base_of(row: Mapping) -> str:
-    """The base a row's model started from: the hash of its weights (`train_base.trained_base`),
+    """The base a row's model started from: the hash of its weights (`metaworld.trained_base`),
     or FIRST_BASE."""
     base = row["base"]
     return base["sha256"] if isinstance(base, dict) and "sha256" in base else FIRST_BASE

@@ -7,7 +7,7 @@ lerobot-train `--policy.pretrained_path=<base>` (the main job's flags, CR's modu
 the base's), evaluate it with stock lerobot-eval at `none` and the graded `position_widened`
 strengths on two sets of episode seeds (`EVAL_SEEDS`: most of a seed's paired difference in the
 from-scratch grid was which episodes succeeded; the renderer averages a cell's sets), and append
-one row to FROM_BASE_RESULTS naming the base (the committed one, `train_base.BASE_DIR`: its
+one row to FROM_BASE_RESULTS naming the base (the committed one, `metaworld.BASE_DIR`: its
 path, training commit and weights hash; a cell is done only for the base its row names). The
 interface choices (`INTERFACE_CHOICES`, beside full on their seeds) come first, then the pairs,
 then the second tier (`SECOND_TIER`), each paired against full. `--calibrate-latent` fine-tunes
@@ -34,8 +34,8 @@ from benchmarks.metaworld import (
     graded_shifts,
     run_dir,
     train_variant,
+    trained_base,
 )
-from benchmarks.train_base import trained_base
 
 # gemma_tiny's D = 64. The paper codes tau in R^2048 with d_z = 128, D/16; here D/16 = 4 ..
 # D/4 = 16 are calibrated (`--calibrate-latent`, two seeds, `none` and the first graded strength).

@@ -4,10 +4,12 @@ evaluation, the success table, the committed results files of the grids; and wha
 (grid_from_scratch.py, train_base.py, grid_from_base.py) and probe_reasoning.py share: the variants,
 seeds and graded shifts, and training a variant and evaluating it at a cell."""
 
+import hashlib
+import json
 from pathlib import Path
 
 from benchmarks import grid
-from benchmarks.grid import RESULTS_DIR, git_commit
+from benchmarks.grid import RESULTS_DIR, ROOT, git_commit
 from lerobot_policy_cr.envs.configuration_metaworld import GRADED
 
 TASKS = "window-open-v3,drawer-open-v3,button-press-v3"
@@ -25,6 +27,9 @@ EVIDENCE_REUSABILITY = RESULTS_DIR / "metaworld_evidence_reusability.jsonl"
 BASE_RESULTS = RESULTS_DIR / "metaworld_base.jsonl"
 FROM_BASE_RESULTS = RESULTS_DIR / "metaworld_from_base.jsonl"
 LATENT_CALIBRATION = RESULTS_DIR / "latent_calibration.jsonl"
+# The committed base (trained by train_base.py): what the from-base grid passes as
+# --policy.pretrained_path.
+BASE_DIR = ROOT / "benchmarks" / "base"
 
 EVIDENCE = ("pi05_like", "full")  # the paired comparison, its reference first
 
@@ -210,4 +215,22 @@ def cell_row(
         **evaluate_cell(checkpoint, eval_dir, perturbation, strength, episodes, eval_seed),
         "train_commit": train_commit(eval_dir.parent),
         "commit": git_commit(),
+    }
+
+
+def weights_hash(checkpoint: Path) -> str:
+    """The first 16 hex digits of the sha256 of a checkpoint's model.safetensors."""
+    return hashlib.sha256((checkpoint / "model.safetensors").read_bytes()).hexdigest()[:16]
+
+
+def trained_base() -> tuple[Path, dict]:
+    """The committed base and what a row says of it: its path in the repository, the commit it
+    was trained at and the hash of its weights."""
+    if not (BASE_DIR / "model.safetensors").exists():
+        raise FileNotFoundError(f"no base in {BASE_DIR}: run python -m benchmarks.train_base --out <dir>")
+    provenance = json.loads((BASE_DIR / "provenance.json").read_text())
+    return BASE_DIR, {
+        "path": str(BASE_DIR.relative_to(ROOT)),
+        "commit": provenance["train_commit"],
+        "sha256": weights_hash(BASE_DIR),
     }

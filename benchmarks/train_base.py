@@ -29,14 +29,14 @@ to replace a different one; rows name the base by the hash of its weights.
 """
 
 import argparse
-import hashlib
 import json
 import shutil
 from pathlib import Path
 from typing import NamedTuple
 
-from benchmarks.grid import ROOT, append, git_commit, pending, set_up_environment
+from benchmarks.grid import append, git_commit, pending, set_up_environment
 from benchmarks.metaworld import (
+    BASE_DIR,
     BASE_RESULTS,
     EVAL_SEED,
     TASKS,
@@ -45,7 +45,9 @@ from benchmarks.metaworld import (
     run_dir,
     train_commit,
     train_variant,
+    trained_base,
     variant_checkpoint,
+    weights_hash,
 )
 
 BASE_TASKS = (
@@ -59,17 +61,9 @@ BASE_STEPS = 6000
 RECORD_SEED = 200_000
 
 
-BASE_DIR = ROOT / "benchmarks" / "base"  # the committed base: what --policy.pretrained_path names
-
-
 def base_checkpoint(out: Path, steps: int = BASE_STEPS) -> Path:
     """The training run's final checkpoint under `out`."""
     return variant_checkpoint(out, BASE_VARIANT, BASE_SEED, steps)
-
-
-def weights_hash(checkpoint: Path) -> str:
-    """The first 16 hex digits of the sha256 of a checkpoint's model.safetensors."""
-    return hashlib.sha256((checkpoint / "model.safetensors").read_bytes()).hexdigest()[:16]
 
 
 def publish_base(out: Path, steps: int) -> None:
@@ -91,19 +85,6 @@ def publish_base(out: Path, steps: int) -> None:
     provenance = {"train_commit": commit, "train_steps": steps, "tasks": list(BASE_TASKS),
                   "record_seed": RECORD_SEED, "train_flags": VARIANTS[BASE_VARIANT]}  # fmt: skip
     (BASE_DIR / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")
-
-
-def trained_base() -> tuple[Path, dict]:
-    """The committed base and what a row says of it: its path in the repository, the commit it
-    was trained at and the hash of its weights."""
-    if not (BASE_DIR / "model.safetensors").exists():
-        raise FileNotFoundError(f"no base in {BASE_DIR}: run python -m benchmarks.train_base --out <dir>")
-    provenance = json.loads((BASE_DIR / "provenance.json").read_text())
-    return BASE_DIR, {
-        "path": str(BASE_DIR.relative_to(ROOT)),
-        "commit": provenance["train_commit"],
-        "sha256": weights_hash(BASE_DIR),
-    }
 
 
 def train_base(out: Path, steps: int, expert_episodes: int) -> None:
