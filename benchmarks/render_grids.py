@@ -11,6 +11,7 @@ are not resampled, so the interval is over training seeds only).
     python -m benchmarks.render_grids    # or: python -m benchmarks.grid_from_scratch --report
 """
 
+import argparse
 from collections import defaultdict
 from pathlib import Path
 
@@ -21,9 +22,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 from scipy import stats
 
-from benchmarks.grid import FIRST_BASE, base_of, write_section
-from benchmarks.grid import rows as read_rows
+from benchmarks.grid import FIRST_BASE, base_of, read_rows, write_section
 from benchmarks.metaworld import (
+    ABLATION_RESULTS,
     BASE_RESULTS,
     CALIBRATION,
     COMPANION,
@@ -32,7 +33,6 @@ from benchmarks.metaworld import (
     EVIDENCE_REUSABILITY,
     FROM_BASE_RESULTS,
     LATENT_CALIBRATION,
-    RESULTS,
     REUSABILITY,
 )
 from lerobot_policy_cr.envs.configuration_metaworld import GRADED
@@ -432,12 +432,19 @@ def render_all(readme: Path = README, root_readme: Path = ROOT_README) -> str:
         put("latent_calibration", success_table(rows))
     if CALIBRATION.exists():
         put("calibration", success_table(read_rows(CALIBRATION)))
-    rows = read_rows(RESULTS)
-    ablation_plot(rows, RESULTS.with_suffix(".png"))
+    rows = read_rows(ABLATION_RESULTS)
+    ablation_plot(rows, ABLATION_RESULTS.with_suffix(".png"))
     put("ablations", success_table(rows))
     put("reusability", render_reusability())
     return "\n\n".join(written)
 
 
-if __name__ == "__main__":
+def main():
+    argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    ).parse_args()
     print(render_all())
+
+
+if __name__ == "__main__":
+    main()

@@ -29,15 +29,26 @@ to replace a different one; rows name the base by the hash of its weights.
 """
 
 import argparse
-import hashlib
 import json
 import shutil
 from pathlib import Path
 from typing import NamedTuple
 
-from benchmarks.grid import ROOT, append, git_commit, pending, set_up_environment
-from benchmarks.grid_from_scratch import EVAL_SEED, VARIANTS, evaluate, final_checkpoint, train_variant
-from benchmarks.metaworld import BASE_RESULTS, TASKS
+from benchmarks.grid import append, git_commit, pending, set_up_environment
+from benchmarks.metaworld import (
+    BASE_DIR,
+    BASE_RESULTS,
+    EVAL_SEED,
+    TASKS,
+    VARIANTS,
+    evaluate_cell,
+    run_dir,
+    train_commit,
+    train_variant,
+    trained_base,
+    variant_checkpoint,
+    weights_hash,
+)
 
 BASE_TASKS = (
     "reach-v3", "push-v3", "door-open-v3", "door-close-v3", "button-press-topdown-v3", "handle-press-v3",
@@ -50,17 +61,9 @@ BASE_STEPS = 6000
 RECORD_SEED = 200_000
 
 
-BASE_DIR = ROOT / "benchmarks" / "base"  # the committed base: what --policy.pretrained_path names
-
-
 def base_checkpoint(out: Path, steps: int = BASE_STEPS) -> Path:
     """The training run's final checkpoint under `out`."""
-    return final_checkpoint(out, BASE_VARIANT, BASE_SEED, steps)
-
-
-def weights_hash(checkpoint: Path) -> str:
-    """The first 16 hex digits of the sha256 of a checkpoint's model.safetensors."""
-    return hashlib.sha256((checkpoint / "model.safetensors").read_bytes()).hexdigest()[:16]
+    return variant_checkpoint(out, BASE_VARIANT, BASE_SEED, steps)
 
 
 def publish_base(out: Path, steps: int) -> None:
@@ -78,23 +81,10 @@ def publish_base(out: Path, steps: int) -> None:
     for file in checkpoint.iterdir():
         if file.name != "train_config.json":
             shutil.copy2(file, BASE_DIR / file.name)
-    commit = (out / f"{BASE_VARIANT}-seed{BASE_SEED}" / "train_commit").read_text().strip()
+    commit = train_commit(run_dir(out, BASE_VARIANT, BASE_SEED))
     provenance = {"train_commit": commit, "train_steps": steps, "tasks": list(BASE_TASKS),
                   "record_seed": RECORD_SEED, "train_flags": VARIANTS[BASE_VARIANT]}  # fmt: skip
     (BASE_DIR / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")
-
-
-def trained_base() -> tuple[Path, dict]:
-    """The committed base and what a row says of it: its path in the repository, the commit it
-    was trained at and the hash of its weights."""
-    if not (BASE_DIR / "model.safetensors").exists():
-        raise FileNotFoundError(f"no base in {BASE_DIR}: run python -m benchmarks.train_base --out <dir>")
-    provenance = json.loads((BASE_DIR / "provenance.json").read_text())
-    return BASE_DIR, {
-        "path": str(BASE_DIR.relative_to(ROOT)),
-        "commit": provenance["train_commit"],
-        "sha256": weights_hash(BASE_DIR),
-    }
 
 
 def train_base(out: Path, steps: int, expert_episodes: int) -> None:
@@ -120,7 +110,7 @@ def evaluate_base(out: Path, episodes: int) -> None:
     steps = json.loads((checkpoint / "provenance.json").read_text())["train_steps"]
     cells = (BaseTask(task) for task in BASE_TASKS)
     for (task,) in pending(BASE_RESULTS, cells, base=base["sha256"], episodes=episodes):
-        success = evaluate(checkpoint, out / "base-eval" / f"{task}-{base['sha256']}", "none", 0.0, episodes,
+        success = evaluate_cell(checkpoint, out / "base-eval" / f"{task}-{base['sha256']}", "none", 0.0, episodes,
                            EVAL_SEED, (task,))["success"][task]  # fmt: skip
         append(BASE_RESULTS, {"task": task, "success": success, "episodes": episodes,
                               "train_steps": steps, "train_flags": VARIANTS[BASE_VARIANT],
