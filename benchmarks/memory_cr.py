@@ -193,7 +193,7 @@ def measure(size: str, recipe: str, batch_size: int, model: str, meta: bool) -> 
     teacher = getattr(module, "teacher", None)
     teacher_bytes = 0  # what the EMA teacher adds: its own (trained) weights and the bf16 residuals
     if teacher is not None:
-        tensors = (*teacher.ema.trained_state().values(), *teacher.ema.residuals.values())
+        tensors = teacher.checkpoint_state().values()  # its trained weights and the residuals
         teacher_bytes = sum(t.numel() * t.element_size() for t in tensors)
     return {
         "start_bytes": start,
