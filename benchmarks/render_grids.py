@@ -432,10 +432,12 @@ def render_all(readme: Path = README, root_readme: Path = ROOT_README) -> str:
         put("latent_calibration", success_table(rows))
     if CALIBRATION.exists():
         put("calibration", success_table(read_rows(CALIBRATION)))
-    rows = read_rows(ABLATION_RESULTS)
-    ablation_plot(rows, ABLATION_RESULTS.with_suffix(".png"))
-    put("ablations", success_table(rows))
-    put("reusability", render_reusability())
+    if ABLATION_RESULTS.exists():
+        rows = read_rows(ABLATION_RESULTS)
+        ablation_plot(rows, ABLATION_RESULTS.with_suffix(".png"))
+        put("ablations", success_table(rows))
+    if REUSABILITY.exists():
+        put("reusability", render_reusability())
     return "\n\n".join(written)
 
 

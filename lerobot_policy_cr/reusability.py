@@ -96,8 +96,8 @@ def reusability_losses(
 
 
 def held_out_batches(policy_path: str, dataset_root: str, batches: int, batch_size: int, device: str):
-    """The checkpoint (eval) and `batches` preprocessed batches of a local LeRobotDataset, shuffled
-    with seed 0 (the same batches for every checkpoint)."""
+    """The checkpoint (eval) and up to `batches` preprocessed batches of a local LeRobotDataset
+    (as many as it fills, at least one), shuffled with seed 0 (the same batches for every checkpoint)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -120,6 +120,10 @@ def held_out_batches(policy_path: str, dataset_root: str, batches: int, batch_si
         generator=torch.Generator().manual_seed(0),
         drop_last=True,
     )
+    if not len(loader):
+        raise ValueError(
+            f"{dataset_root} holds fewer frames than one batch of {batch_size}: pass a smaller batch size"
+        )
     return policy, (preprocessor(batch) for _, batch in zip(range(batches), loader, strict=False))
 
 
@@ -131,7 +135,7 @@ def reusability_scores(
     consumer: str | None = None,
     device: str = "cpu",
 ):
-    """Mean of `reusability_losses` over `batches` shuffled batches of a LeRobotDataset (+ the
+    """Mean of `reusability_losses` over the held-out batches (`held_out_batches`) (+ the
     consumer: by default the teacher, or the student where the policy has no teacher)."""
     policy, held_out = held_out_batches(policy_path, dataset_root, batches, batch_size, device)
     consumer = resolve_consumer(policy.config, consumer)
@@ -140,21 +144,16 @@ def reusability_scores(
             f"{policy_path} has no teacher.safetensors: pass a lerobot-train checkpoint directory "
             "(checkpoints/<step>/pretrained_model), which holds the EMA teacher"
         )
-    totals = dict.fromkeys(CODE_SOURCES, 0.0)
-    for index, batch in enumerate(held_out):
-        for name, value in reusability_losses(policy, batch, index, consumer).items():
-            totals[name] += value / batches
-    return totals | {"consumer": consumer}
+    losses = [reusability_losses(policy, batch, index, consumer) for index, batch in enumerate(held_out)]
+    return {name: sum(loss[name] for loss in losses) / len(losses) for name in CODE_SOURCES} | {
+        "consumer": consumer
+    }
 
 
 def flow_matching_scores(policy_path: str, dataset_root: str, batches: int, batch_size: int, device="cpu"):
-    """Mean `flow_matching_error` over `batches` shuffled batches of a LeRobotDataset."""
+    """Mean `flow_matching_error` over the held-out batches (`held_out_batches`)."""
     policy, held_out = held_out_batches(policy_path, dataset_root, batches, batch_size, device)
     errors = [flow_matching_error(policy, batch, index) for index, batch in enumerate(held_out)]
-    if not errors:
-        raise ValueError(
-            f"{dataset_root} holds fewer frames than one batch of {batch_size}: pass a smaller batch size"
-        )
     return sum(errors) / len(errors)
 
 

@@ -1,13 +1,10 @@
 """The reports of the Meta-World evidence: success table, ablation table and plot, z PCA plot."""
 
 import json
-import sys
 
 import numpy as np
 import pytest
-from conftest import EXAMPLES
 
-sys.path.insert(0, str(EXAMPLES))
 
 
 def test_success_table_has_a_row_per_task_and_the_mean():
@@ -24,7 +21,7 @@ def test_success_table_has_a_row_per_task_and_the_mean():
 
 
 def test_latent_trajectories_follow_rollouts_and_pca_finds_the_varying_axis(tmp_path):
-    from reasoning_plot import load_trajectories, pca_2d, plot_latent_trajectories
+    from examples.reasoning_plot import load_trajectories, pca_2d, plot_latent_trajectories
 
     codes = tmp_path / "codes.jsonl"
     lines = [  # 2 envs in a batch, 1 slot of d_z = 3, 3 horizons: z moves along axis 0 only
@@ -128,7 +125,8 @@ def test_robustness_curve_and_sections_are_written(tmp_path):
 
 
 def test_evidence_grid_pairs_seeds_and_names_each_shift():
-    from benchmarks.grid_from_scratch import EVIDENCE, STRENGTHS, evidence_cells, ungraded_strength
+    from benchmarks.grid_from_scratch import evidence_cells, ungraded_strength
+    from benchmarks.metaworld import EVIDENCE, STRENGTHS
 
     cells = evidence_cells()
     first = cells[: 2 * (1 + len(STRENGTHS))]
@@ -196,8 +194,7 @@ def test_reusability_under_shift_is_what_another_sample_z_adds_per_consumer_and_
 
 
 def test_libero_pro_table_has_the_paper_layout_and_suite_means_of_complete_suites(tmp_path):
-    sys.path.insert(0, str(EXAMPLES / "libero"))
-    from render_libero_pro import load, render
+    from examples.libero.render_libero_pro import load, render
 
     rows = [
         ("libero_object", p, v) for p, v in zip(("object", "position", "semantic", "task"), (90, 50, 100, 20))
@@ -283,3 +280,18 @@ def test_base_table_lists_each_own_task_and_the_mean_a_column_per_base():
         "| push-v3 | – | 40 |",
         "| **mean** | **20.0** | **65.0** |",
     ]
+
+
+def test_a_results_folder_without_rows_renders_nothing_and_writes_nothing(tmp_path, monkeypatch):
+    """`render_all` renders the grids that have rows: with none (a fresh results folder) it
+    renders and writes nothing, the ablation grid included."""
+    from benchmarks import render_grids
+
+    for name in ("EVIDENCE_RESULTS", "COMPANION", "EVIDENCE_REUSABILITY", "BASE_RESULTS", "FROM_BASE_RESULTS",
+                 "LATENT_CALIBRATION", "CALIBRATION", "ABLATION_RESULTS", "REUSABILITY"):  # fmt: skip
+        monkeypatch.setattr(render_grids, name, tmp_path / "results" / f"{name.lower()}.jsonl")
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- ablations -->\n<!-- /ablations -->\n")
+    assert render_grids.render_all(readme, readme) == ""
+    assert readme.read_text() == "<!-- ablations -->\n<!-- /ablations -->\n"
+    assert not (tmp_path / "results").exists()

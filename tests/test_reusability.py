@@ -7,7 +7,12 @@ import torch
 from tiny import tiny_batch, tiny_config
 
 from lerobot_policy_cr.modeling_cr import CRPolicy
-from lerobot_policy_cr.reusability import flow_matching_error, reusability_losses
+from lerobot_policy_cr.reusability import (
+    flow_matching_error,
+    held_out_batches,
+    reusability_losses,
+    reusability_scores,
+)
 
 
 def test_scores_are_finite_seeded_and_differ_by_code_source():
@@ -104,3 +109,26 @@ def test_flow_matching_error_of_a_zero_field_is_the_mean_square_target(use_thoug
     assert flow_matching_error(policy, batch, seed=7) == pytest.approx(expected, rel=1e-6)
     assert flow_matching_error(policy, batch, seed=7) == flow_matching_error(policy, batch, seed=7)
     assert flow_matching_error(policy, batch, seed=8) != pytest.approx(expected, rel=1e-3)
+
+
+def test_held_out_scores_average_the_batches_the_dataset_fills(tiny_dataset, tmp_path):
+    """A held-out set that fills fewer batches than asked for is averaged over those it fills (not
+    divided by the number asked for); one too small for a single batch says what to pass."""
+    from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    repo_id, root = tiny_dataset
+    metadata = LeRobotDatasetMetadata(repo_id, root=root)
+    policy = make_policy(tiny_config(input_features={}, output_features={}), ds_meta=metadata)
+    policy.save_pretrained(tmp_path)
+    for pipeline in make_pre_post_processors(policy.config, dataset_stats=metadata.stats):
+        pipeline.save_pretrained(tmp_path)
+    scores = reusability_scores(str(tmp_path), str(root), 8, 32, "student")
+    policy, held_out = held_out_batches(str(tmp_path), str(root), 8, 32, "cpu")
+    losses = [reusability_losses(policy, batch, index, "student") for index, batch in enumerate(held_out)]
+    assert len(losses) == 3  # 4 episodes of 24 frames: 3 batches of 32, not the 8 asked for
+    assert scores == {name: pytest.approx(sum(loss[name] for loss in losses) / 3) for name in losses[0]} | {
+        "consumer": "student"
+    }
+    with pytest.raises(ValueError, match="fewer frames than one batch of 128: pass a smaller batch size"):
+        reusability_scores(str(tmp_path), str(root), 1, 128, "student")
