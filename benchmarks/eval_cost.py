@@ -7,8 +7,8 @@ costs about 3 × 150 × batch env steps (physics and the 64 px render of each ob
 registration), env construction and the first reset. This script times each part in this
 process, one core, and prints the sum beside a real lerobot-eval of the same cell, so that what
 is neither env physics nor the policy shows as the difference. Unlike the grids, it leaves the Hub
-as the caller set it (`set_up_environment(offline=False)`), as it always did: what the checkpoint
-loads beside its own directory (a tokenizer, a pretrained path) may come from there.
+as the caller set it (`set_up_environment(offline=False)`): what the checkpoint loads beside its
+own directory (a tokenizer, a pretrained path) may come from there.
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python -m benchmarks.eval_cost <checkpoint> [--episodes 20] [--real]
 """

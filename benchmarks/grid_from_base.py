@@ -126,9 +126,10 @@ def run_cell(out, base, variant, seed, perturbation, strength, eval_seed, latent
     }
 
 
-def pending_cells(base: dict, variants, seeds) -> list[FromBaseCell]:
-    """The cells of `variants` and `seeds` that no row of `base` (its row fields) holds yet."""
-    cells = pending(FROM_BASE_RESULTS, grid_cells(), base=base["sha256"])
+def pending_cells(base_fields: dict, variants, seeds) -> list[FromBaseCell]:
+    """The cells of `variants` and `seeds` that no row of FROM_BASE_RESULTS for this base holds
+    yet (`base_fields`: what its rows say of the base, `trained_base`)."""
+    cells = pending(FROM_BASE_RESULTS, grid_cells(), base=base_fields["sha256"])
     return [cell for cell in cells if cell.variant in variants and cell.seed in seeds]
 
 

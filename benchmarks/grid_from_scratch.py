@@ -37,14 +37,14 @@ from benchmarks.metaworld import (
     EVIDENCE,
     EVIDENCE_RESULTS,
     EVIDENCE_REUSABILITY,
-    HELD_OUT_SEED,
     REUSABILITY,
     SEEDS,
-    STRENGTHS,
     TASKS,
     VARIANTS,
     cell_row,
     graded_shifts,
+    held_out_root,
+    record_held_out,
     run_dir,
     train_commit,
     train_variant,
@@ -53,9 +53,8 @@ from benchmarks.metaworld import (
 
 SECOND_TIER = ("no_thoughts", "no_gaussian_latent", "random_wae_init")
 LEGACY = ("position", "object", "semantic", "task")  # ungraded: strength = ungraded_strength()
-PAIRED_SEEDS = SEEDS[:6]  # the minimum; seeds 7-12 until the paired CI is within ±6 points
+SECOND_TIER_SEEDS = SEEDS[:6]
 OLD_SEEDS = SEEDS[:3]  # the ablation grid of issues 1-13
-HELD_OUT_EPISODES = 3  # per task, at every shift
 
 
 def ungraded_strength(perturbation: str) -> float:
@@ -69,7 +68,7 @@ def evidence_cells() -> list[Cell]:
     seed, then the second tier on the first six seeds."""
     shifts = graded_shifts()
     evidence = [Cell(v, s, *shift) for s in SEEDS for v in EVIDENCE for shift in shifts]
-    second = [Cell(v, s, *shift) for s in PAIRED_SEEDS for v in SECOND_TIER for shift in shifts]
+    second = [Cell(v, s, *shift) for s in SECOND_TIER_SEEDS for v in SECOND_TIER for shift in shifts]
     return evidence + second
 
 
@@ -107,23 +106,6 @@ def calibrate(out: Path, steps: int, episodes: int, variants: list[str], seeds: 
         row = cell_row(final, eval_dir, variant, seed, perturbation, strength, episodes)
         append(CALIBRATION, row)
         print(f"calibrate {variant} seed {seed} s={strength}: {row['overall_success']:.1f}%", flush=True)
-
-
-def held_out_root(out: Path, strength: float) -> Path:
-    """Expert episodes at held-out seeds (HELD_OUT_SEED), in distribution (`held_out`, also the
-    reusability data) or under the graded position shift `strength` (the same seeds)."""
-    return out / "held_out" if strength == 0 else out / f"held_out-widened{strength:g}"
-
-
-def record_held_out(out: Path) -> None:
-    from benchmarks.record_metaworld import record_once
-
-    for strength in (0.0, *STRENGTHS):
-        root = held_out_root(out, strength)
-        shift = {"perturbation": "position_widened", "strength": strength} if strength else {}
-        record_once(
-            root, TASKS.split(","), HELD_OUT_EPISODES, seed=HELD_OUT_SEED, repo_id="local/held_out", **shift
-        )
 
 
 def score_companion(out: Path, steps: int, variants: list[str], seeds: list[int]) -> None:

@@ -1,7 +1,7 @@
 """Peak memory of one training step and of one inference call, CR against LeRobot's π0.5 at the
 same dims, counted exactly.
 
-    python -m benchmarks.memory_cr            # bench (real tensors) + π0.5 size (estimated), ~10 min on 2 cores
+    python -m benchmarks.memory_cr            # bench (real tensors) + π0.5 size (estimated), ~35 min on a busy 2-core machine
 
 A step is what lerobot-train runs: forward, backward, gradient clipping, AdamW (foreach, as on
 a GPU), zero_grad and CR's `update()` (the EMA teacher), after one warm-up step so that the

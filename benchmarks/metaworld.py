@@ -2,7 +2,8 @@
 tasks, the lerobot-train and lerobot-eval flags of the tiny CR, what a row reads from an
 evaluation, the success table, the committed results files of the grids; and what the grids
 (grid_from_scratch.py, train_base.py, grid_from_base.py) and probe_reasoning.py share: the variants,
-seeds and graded shifts, and training a variant and evaluating it at a cell."""
+seeds and graded shifts, training a variant and evaluating it at a cell, and the committed base
+(`BASE_DIR`, `trained_base`)."""
 
 import hashlib
 import json
@@ -146,6 +147,27 @@ EVAL_SEED = 1000
 
 def graded_shifts() -> list[tuple[str, float]]:
     return [("none", 0.0)] + [("position_widened", s) for s in STRENGTHS]
+
+
+HELD_OUT_EPISODES = 3  # per task, at every shift
+
+
+def held_out_root(out: Path, strength: float) -> Path:
+    """Expert episodes at held-out seeds (HELD_OUT_SEED), in distribution (`held_out`, also the
+    reusability data) or under the graded position shift `strength` (the same seeds)."""
+    return out / "held_out" if strength == 0 else out / f"held_out-widened{strength:g}"
+
+
+def record_held_out(out: Path, strengths: tuple[float, ...] = (0.0, *STRENGTHS)) -> None:
+    """Record the held-out expert episodes at each of `strengths` (once: `record_once`)."""
+    from benchmarks.record_metaworld import record_once
+
+    for strength in strengths:
+        root = held_out_root(out, strength)
+        shift = {"perturbation": "position_widened", "strength": strength} if strength else {}
+        record_once(
+            root, TASKS.split(","), HELD_OUT_EPISODES, seed=HELD_OUT_SEED, repo_id="local/held_out", **shift
+        )
 
 
 def run_dir(out: Path, variant: str, seed: int) -> Path:

@@ -29,7 +29,7 @@ import draccus
 import torch
 
 from benchmarks.grid import set_up_environment
-from benchmarks.metaworld import HELD_OUT_SEED, TASKS, train_flags  # HELD_OUT_SEED: not the training data's
+from benchmarks.metaworld import TASKS, held_out_root, record_held_out, train_flags
 
 
 def gradient_norms(policy, losses: dict, weights: dict) -> dict[str, dict[str, float]]:
@@ -73,9 +73,10 @@ HYPOTHESES = ("clip_per_term",)
 
 
 @torch.no_grad()
-def thought_attention_share(policy, batch) -> tuple[float, float]:
-    """The expert's mean attention on the thought tokens (all layers, heads, action tokens) and
-    the share of the valid context they are (what uniform attention would give them)."""
+def thought_attention_share(policy, batch) -> tuple[float, float, dict[str, float]]:
+    """The expert's mean attention on the thought tokens (all layers, heads, action tokens), the
+    share of the valid context they are (what uniform attention would give them) and the
+    interface's fidelity (`interface_fidelity`; 0, 0 and {} without thoughts)."""
     model = policy.model
     context, thoughts = model.think(policy.observation(batch), policy.active_thought_slots)
     if thoughts is None:
@@ -135,7 +136,7 @@ def main():
 
     out = Path(args.out)
     record_once(out / "dataset", TASKS.split(","), args.expert_episodes)
-    record_once(out / "held_out", TASKS.split(","), 3, seed=HELD_OUT_SEED, repo_id="local/held_out")
+    record_held_out(out, strengths=(0.0,))  # in distribution: out / "held_out"
     flags = train_flags(out / "dataset", out / "unused", args.steps, args.seed, save_freq=args.steps)
     cfg = draccus.parse(TrainPipelineConfig, args=[*flags, *overrides])
     cfg.validate()
@@ -147,7 +148,7 @@ def main():
     loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, drop_last=True)
     held_out = LeRobotDataset(
         "local/held_out",
-        root=out / "held_out",
+        root=held_out_root(out, 0.0),
         delta_timestamps=resolve_delta_timestamps(cfg.policy, dataset.meta),
     )
     held_out_batch = preprocessor(

@@ -26,6 +26,7 @@ import numpy as np
 from lerobot.datasets import LeRobotDataset
 from tqdm import tqdm
 
+from benchmarks.metaworld import TASKS
 from lerobot_policy_cr.envs.metaworld_env import CRMetaworldEnv
 
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
@@ -137,7 +138,7 @@ def record_once(root: str | Path, tasks: list[str], episodes: int, **options) ->
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", required=True)
-    parser.add_argument("--tasks", default="window-open-v3,drawer-open-v3,button-press-v3")
+    parser.add_argument("--tasks", default=TASKS)
     parser.add_argument("--episodes", type=int, default=15, help="successful episodes per task")
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--max-steps", type=int, default=150)

@@ -8,7 +8,7 @@ env's processors) and labelled with the instruction the env sends. The data only
 env's schema: it is for checking the train -> checkpoint -> lerobot-eval path, not for learning
 the task.
 
-    MUJOCO_GL=egl python examples/make_env_dataset.py --env pusht --root outputs/pusht_dataset
+    MUJOCO_GL=egl python -m examples.make_env_dataset --env pusht --root outputs/pusht_dataset
 """
 
 import argparse

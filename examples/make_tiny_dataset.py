@@ -5,7 +5,7 @@ which ("move the dot to the left goal" / "... right goal"), so the policy must r
 image and the instruction. Observation: `observation.images.top` (H x W RGB, the dot and both
 goals drawn), `observation.state` (dot x, y); action: the next (dx, dy) step.
 
-    python examples/make_tiny_dataset.py --root outputs/cr_tiny_dataset
+    python -m examples.make_tiny_dataset --root outputs/cr_tiny_dataset
 """
 
 import argparse

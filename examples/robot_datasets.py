@@ -13,7 +13,7 @@ video) with synthetic motion, for checking that stock lerobot-train reads them c
 
 Task strings are the paper's task families and canonical subtasks (appendix).
 
-    python examples/robot_datasets.py hsr --root outputs/hsr_dataset --image-size 48 64
+    python -m examples.robot_datasets hsr --root outputs/hsr_dataset --image-size 48 64
 """
 
 import argparse

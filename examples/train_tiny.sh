@@ -6,7 +6,7 @@ OUT=${OUT:-outputs/tiny}
 STEPS=${STEPS:-40}
 export HF_HUB_OFFLINE=1
 
-python examples/make_tiny_dataset.py --root "$OUT/dataset"
+python -m examples.make_tiny_dataset --root "$OUT/dataset"
 rm -rf "$OUT/train"
 lerobot-train \
   --policy.type=cr \

@@ -54,7 +54,7 @@ class CRConfig(PI05Config):
     # is 10.0 points below False in distribution (95 % CI [-16.1, -3.9]) and 8.7 below under
     # position_widened 0.2 ([-13.0, -4.5]); trained from scratch at d_z > D
     # (benchmarks/grid_from_scratch.py, 3 seeds, both with wae_near_identity_init=false),
-    # 33.3 ± 1.7 % (True) against 67.2 ± 7.5 % (False) in distribution.
+    # 33.3 ± 1.7 % (True) against 67.2 ± 7.5 % (False) in distribution (mean ± s.d. over seeds).
     wae_trains_thoughts: bool = False
     # How q_phi and p_psi start (the paper leaves it open). True (default): p_psi(q_phi(tau)) ~
     # P^T P tau, P (d_z, D) semi-orthogonal (`ThoughtInterface.start_near_identity`): the identity
@@ -63,7 +63,7 @@ class CRConfig(PI05Config):
     # expert learns to act from the observation prefix before the interface carries anything:
     # it then ignores z. Meta-World grid (benchmarks/grid_from_scratch.py, 3 seeds): a shuffled
     # z raises the held-out error 1.69x (student) / 1.63x (teacher) with True, 1.05x with False;
-    # success 58.9 ± 6.3 % in distribution (False 67.2 ± 7.5, use_thoughts=false 54.4 ± 8.4),
+    # success (mean ± s.d.) 58.9 ± 6.3 % in distribution (False 67.2 ± 7.5, use_thoughts=false 54.4 ± 8.4),
     # 6.7 % under `position` (False 6.1, use_thoughts=false 6.1). From a pretrained base at
     # d_z = 4 < D, where it is a rank-4 projection (benchmarks/grid_from_base.py, 3 paired
     # seeds): False is 2.8 points below True in distribution ([-5.2, -0.4]) and level under

@@ -1,4 +1,5 @@
-"""The EMA teacher (paper, "Reusable reasoning through self-verification"):
+"""The EMA update of the teacher's weights (paper, "Reusable reasoning through
+self-verification"):
 
     theta_bar <- gamma theta_bar + (1 - gamma) theta     after every optimizer step.
 

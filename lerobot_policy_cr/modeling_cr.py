@@ -8,8 +8,9 @@ One training step (paper, section "Continuous Reasoning"):
    prefix and N thoughts take N + 2 VLM passes);
 3. the action expert predicts the flow-matching field over the cache with the chunk-causal
    mask (`CRModel.velocity`);
-4. the EMA teacher encodes the same prefix with its own weights, decodes the student's codes
-   z with its own decoder and predicts the field for the same x_t, t (`teacher.Teacher`).
+4. the EMA teacher encodes the same prefix with its own weights (or reuses the student's when
+   the VLM is frozen, `Teacher.shares_prefix`), decodes the student's codes z with its own
+   decoder and predicts the field for the same x_t, t (`teacher.Teacher`).
 The losses live in `losses.py`, the thought modules in `thoughts.py`, the teacher in
 `teacher.py`, the checkpoint files in `checkpoints.py`.
 """
@@ -409,7 +410,8 @@ class CRPolicy(PI05Policy):
         student's training pass (prefix, thoughts, action expert) and its sampling (prefix,
         thoughts, every denoising step), each one graph. The compiled functions live on the
         policy, not on `model`, so the teacher (a deep copy of `model`) never runs the student's.
-        The teacher's pass (`Teacher.forward`) is compiled the same way when the teacher is built.
+        The teacher's pass (`Teacher.forward`: its network's `act_from_codes`) is compiled the same
+        way when the teacher is built.
         The curriculum compiles one graph per number of active slots and pass; the last stage's
         are reused from then on, with `gradient_checkpointing=true` too (`compiled`)."""
         torch.set_float32_matmul_precision("high")

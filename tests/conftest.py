@@ -6,7 +6,6 @@ for _offline in ("HF_HUB_OFFLINE", "HF_DATASETS_OFFLINE", "TRANSFORMERS_OFFLINE"
     os.environ[_offline] = "1"
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering for the gym envs
 
-import sys
 from pathlib import Path
 
 import huggingface_hub.constants
@@ -44,8 +43,7 @@ def tokenizer_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
     """A small local LeRobotDataset (examples/make_tiny_dataset.py): (repo_id, root)."""
-    sys.path.insert(0, str(EXAMPLES))
-    from make_tiny_dataset import REPO_ID, make_dataset
+    from examples.make_tiny_dataset import REPO_ID, make_dataset
 
     root = tmp_path_factory.mktemp("dataset") / "cr_tiny"
     make_dataset(root, episodes=4, steps=24)

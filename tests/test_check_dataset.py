@@ -1,8 +1,5 @@
-import sys
-
 import numpy as np
 import pytest
-from conftest import EXAMPLES
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from tiny import tiny_config
@@ -85,8 +82,7 @@ def test_a_dataset_without_action_is_a_clear_error():
 
 
 def test_repair_quantiles_rewrites_the_datasets_stats(tmp_path):
-    sys.path.insert(0, str(EXAMPLES))
-    import robot_datasets
+    from examples import robot_datasets
 
     dataset = robot_datasets.make_tx_g2(tmp_path / "g2", steps=6, image_size=(8, 8))
     before = "\n".join(describe(dataset.meta, CRConfig(device="cpu")))

@@ -1,15 +1,12 @@
 """A CR checkpoint from stock lerobot-train, evaluated by stock lerobot-eval on the real gym envs."""
 
 import json
-import sys
 
 import pytest
 
-from conftest import EXAMPLES
 from tiny import eval_one_episode, run_cli, tiny_train_flags
 
 pytestmark = pytest.mark.slow
-sys.path.insert(0, str(EXAMPLES))
 
 
 @pytest.mark.parametrize(
@@ -21,7 +18,7 @@ sys.path.insert(0, str(EXAMPLES))
     ],
 )  # fmt: skip
 def test_lerobot_eval_runs_a_cr_checkpoint(env, env_flags, dataset_args, extra_train, tmp_path):
-    from make_env_dataset import make_dataset
+    from examples.make_env_dataset import make_dataset
 
     dataset = make_dataset(env, tmp_path / "dataset", **dataset_args)
     run_cli(

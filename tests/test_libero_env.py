@@ -6,6 +6,7 @@ Needs the `libero` extra, whose MuJoCo excludes gym-aloha's: `make test` runs th
 """
 
 import json
+import os
 import subprocess
 import sys
 
@@ -20,8 +21,6 @@ from libero.libero import benchmark
 from conftest import EXAMPLES
 from lerobot_policy_cr.envs.libero_env import bddl_file, bddl_instruction, suite_episode_length
 from tiny import eval_one_episode, run_cli, tiny_train_flags
-
-sys.path.insert(0, str(EXAMPLES))
 
 
 def sent_instruction(suite: str, task_id: int) -> str:
@@ -93,7 +92,7 @@ def test_perturbed_suites_keep_the_step_limit_of_the_suite_they_perturb():
 @pytest.fixture(scope="module")
 def libero_checkpoint(tmp_path_factory):
     """A tiny CR trained 2 steps by stock lerobot-train on a dataset recorded from cr_libero."""
-    from make_env_dataset import make_dataset
+    from examples.make_env_dataset import make_dataset
 
     root = tmp_path_factory.mktemp("libero")
     dataset = make_dataset("cr_libero", root / "dataset", episodes=1, steps=4, image_size=32)
@@ -120,21 +119,23 @@ def test_lerobot_eval_runs_a_cr_checkpoint_on_a_perturbed_suite(libero_checkpoin
 @pytest.mark.slow
 def test_the_grid_runs_resumably_and_renders_the_paper_table(libero_checkpoint, tmp_path):
     grid = [
-        sys.executable, str(EXAMPLES / "libero" / "libero_pro_grid.py"), f"--policy-path={libero_checkpoint}",
+        sys.executable, "-m", "examples.libero.libero_pro_grid", f"--policy-path={libero_checkpoint}",
         "--label=tiny CR", f"--results={tmp_path / 'tiny.jsonl'}", f"--output-dir={tmp_path / 'eval'}",
         "--suites", "libero_object", "--perturbations", "position", "semantic",
         "--episodes-per-task=2", "--task-ids", "0", "--batch-size=1", "--", *SMALL_ENV, "--policy.device=cpu",
     ]  # fmt: skip
-    subprocess.run(grid, check=True, cwd=tmp_path, capture_output=True)
+    path = os.pathsep.join([str(EXAMPLES.parent), *filter(None, [os.environ.get("PYTHONPATH")])])
+    env = {**os.environ, "PYTHONPATH": path}  # the repository root, for `python -m examples.libero...`
+    subprocess.run(grid, check=True, cwd=tmp_path, capture_output=True, env=env)
     rows = [json.loads(line) for line in (tmp_path / "tiny.jsonl").read_text().splitlines()]
     assert [(r["env_task"], r["n_episodes"]) for r in rows] == [
         ("libero_object_swap", 2),
         ("libero_object_lan", 2),
     ]
-    again = subprocess.run(grid, check=True, cwd=tmp_path, capture_output=True, text=True)
+    again = subprocess.run(grid, check=True, cwd=tmp_path, capture_output=True, text=True, env=env)
     assert again.stdout.count("skipped") == 2 and len((tmp_path / "tiny.jsonl").read_text().splitlines()) == 2
-    render = [sys.executable, str(EXAMPLES / "libero" / "render_libero_pro.py"), str(tmp_path / "tiny.jsonl")]
-    table = subprocess.run(render, check=True, capture_output=True, text=True).stdout.splitlines()
+    render = [sys.executable, "-m", "examples.libero.render_libero_pro", str(tmp_path / "tiny.jsonl")]
+    table = subprocess.run(render, check=True, capture_output=True, text=True, env=env).stdout.splitlines()
     cells = table[2].strip("| ").split(" | ")
     position, semantic = (f"{r['pc_success']:.1f}" for r in rows)
     assert cells[0] == "tiny CR" and cells[11:16] == ["–", position, semantic, "–", "–"]

@@ -3,22 +3,19 @@ exact resume, and stock lerobot-eval from the adapter checkpoint (CLI, ~2 min)."
 
 import json
 import re
-import sys
 
 import pytest
 import torch
 from safetensors.torch import load_file
 
-from conftest import EXAMPLES
 from tiny import eval_one_episode, resumable_copy, run_cli, tiny_train_flags
 
 pytestmark = pytest.mark.slow
-sys.path.insert(0, str(EXAMPLES))
 PUSHT = ["--policy.default_task=push the T-shaped block onto the target", "--policy.n_action_steps=8"]
 
 
 def test_lora_trains_resumes_exactly_and_evaluates_from_its_adapter_checkpoint(tmp_path):
-    from make_env_dataset import make_dataset
+    from examples.make_env_dataset import make_dataset
 
     dataset = make_dataset("pusht", tmp_path / "dataset", episodes=2, steps=10)
 

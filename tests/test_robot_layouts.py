@@ -1,24 +1,21 @@
 """Stock lerobot-train on the HSR and TX-G2 layouts (examples/robot_datasets.py), then inference."""
 
 import re
-import sys
 
 import pytest
 from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 
-from conftest import EXAMPLES
 from lerobot_policy_cr.check_dataset import describe
 from lerobot_policy_cr.modeling_cr import CRPolicy
 from tiny import run_cli, tiny_train_flags
 
 pytestmark = pytest.mark.slow
-sys.path.insert(0, str(EXAMPLES))
 
 
 @pytest.mark.parametrize("layout, stride, action_dim", [("hsr", 1, 32), ("tx_g2", 3, 20)])
 def test_lerobot_train_and_inference_on_the_robot_layouts(layout, stride, action_dim, tmp_path):
-    import robot_datasets
+    from examples import robot_datasets
 
     if layout == "hsr":
         dataset = robot_datasets.make_hsr(tmp_path / "data", image_size=(48, 64), with_extra_keys=True)

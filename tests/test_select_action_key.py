@@ -1,11 +1,9 @@
 """Training on `action.relative` / `action.absolute`: a dataset copy whose `action` is the chosen key."""
 
-import sys
 
 import numpy as np
 import pytest
 import torch
-from conftest import EXAMPLES
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.datasets.factory import resolve_delta_timestamps
 
@@ -13,12 +11,11 @@ from lerobot_policy_cr import CRConfig
 from lerobot_policy_cr.check_dataset import main as check_dataset
 from lerobot_policy_cr.select_action_key import select_action_key
 
-sys.path.insert(0, str(EXAMPLES))
 
 
 @pytest.fixture(scope="module")
 def hsr(tmp_path_factory):
-    from robot_datasets import make_hsr
+    from examples.robot_datasets import make_hsr
 
     return make_hsr(
         tmp_path_factory.mktemp("hsr") / "src",

@@ -6,7 +6,7 @@ tasks per suite: 200 episodes per cell. Each cell is one stock `lerobot-eval
 is appended as one JSON line to --results, and cells already there are skipped, so a stopped
 grid continues where it stopped. `render_libero_pro.py` turns results files into the paper's table.
 
-    MUJOCO_GL=egl python examples/libero/libero_pro_grid.py --policy-path <ckpt>/pretrained_model \\
+    MUJOCO_GL=egl python -m examples.libero.libero_pro_grid --policy-path <ckpt>/pretrained_model \\
         --label "CR (ours)" --results outputs/libero_pro/cr.jsonl [-- <more lerobot-eval flags>]
 """
 

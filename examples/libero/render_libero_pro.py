@@ -4,14 +4,14 @@ One row per label (results of `libero_pro_grid.py`, any number of files); per su
 position, semantic and task success rates (%) and the suite mean, the arithmetic mean of the
 four (shown once all four exist); last, the average suite mean over complete suites.
 
-    python examples/libero/render_libero_pro.py outputs/libero_pro/*.jsonl
+    python -m examples.libero.render_libero_pro outputs/libero_pro/*.jsonl
 """
 
 import argparse
 import json
 from pathlib import Path
 
-from libero_pro_grid import PERTURBATIONS, SUITES
+from examples.libero.libero_pro_grid import PERTURBATIONS, SUITES
 
 SHORT = {"object": "Obj.", "position": "Pos.", "semantic": "Sem.", "task": "Task"}
 
