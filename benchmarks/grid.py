@@ -26,6 +26,9 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import NamedTuple
 
+from lerobot_policy_cr.adapters import ADAPTER_WEIGHTS_FILE
+from lerobot_policy_cr.checkpoints import STUDENT_FILE
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS_DIR = ROOT / "benchmarks" / "results"
 # The first base of the from-base grid, lost with its machine before bases were committed: its
@@ -133,7 +136,7 @@ def train(train_dir: Path, flags: list[str], steps: int, commit_file: Path | Non
 
 
 EVAL_RUN = "lerobot_eval_run.json"  # beside eval_info.json: the flags, the checkpoint, the seconds
-WEIGHTS = ("model.safetensors", "adapter_model.safetensors")  # a policy's weights, or a LoRA's
+WEIGHTS = (STUDENT_FILE, ADAPTER_WEIGHTS_FILE)  # a policy's weights, or a LoRA's
 
 
 def checkpoint_identity(flags: Iterable[str]) -> dict | None:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from benchmarks import grid
 from benchmarks.grid import RESULTS_DIR, ROOT, git_commit
+from lerobot_policy_cr.checkpoints import STUDENT_FILE
 from lerobot_policy_cr.envs.configuration_metaworld import GRADED
 
 TASKS = "window-open-v3,drawer-open-v3,button-press-v3"
@@ -242,13 +243,13 @@ def cell_row(
 
 def weights_hash(checkpoint: Path) -> str:
     """The first 16 hex digits of the sha256 of a checkpoint's model.safetensors."""
-    return hashlib.sha256((checkpoint / "model.safetensors").read_bytes()).hexdigest()[:16]
+    return hashlib.sha256((checkpoint / STUDENT_FILE).read_bytes()).hexdigest()[:16]
 
 
 def trained_base() -> tuple[Path, dict]:
     """The committed base and what a row says of it: its path in the repository, the commit it
     was trained at and the hash of its weights."""
-    if not (BASE_DIR / "model.safetensors").exists():
+    if not (BASE_DIR / STUDENT_FILE).exists():
         raise FileNotFoundError(f"no base in {BASE_DIR}: run python -m benchmarks.train_base --out <dir>")
     provenance = json.loads((BASE_DIR / "provenance.json").read_text())
     return BASE_DIR, {
