@@ -135,6 +135,10 @@ def train(train_dir: Path, flags: list[str], steps: int, commit_file: Path | Non
     return checkpoint
 
 
+# A simulated evaluation counts the actions outside the checkpoint's bound instead of stopping at
+# the first (README, "Run it on your robot"); not part of the recorded flags: runs from before the
+# bound acted the same, unbounded.
+SIMULATED = "--policy.out_of_bound_actions=count"
 EVAL_RUN = "lerobot_eval_run.json"  # beside eval_info.json: the flags, the checkpoint, the seconds
 WEIGHTS = (STUDENT_FILE, ADAPTER_WEIGHTS_FILE)  # a policy's weights, or a LoRA's
 
@@ -167,7 +171,7 @@ def evaluate(eval_dir: Path, flags: list[str], writes: Iterable[Path] = ()) -> t
     for path in writes:
         path.unlink(missing_ok=True)
     start = time.time()
-    lerobot("lerobot-eval", *flags)
+    lerobot("lerobot-eval", *flags, SIMULATED)
     seconds = time.time() - start
     run.write_text(json.dumps({"flags": list(flags), "checkpoint": checkpoint, "seconds": seconds}) + "\n")
     return json.loads(info.read_text()), seconds

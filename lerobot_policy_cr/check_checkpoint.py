@@ -1,138 +1,277 @@
-"""Whether loading a checkpoint runs anything a checkpoint file names, file by file.
+"""Whether a checkpoint is what CR writes, every value checked, before anything loads it.
 
-    python -m lerobot_policy_cr.check_checkpoint <checkpoint dir or Hub repo id>
+    python -m lerobot_policy_cr.check_checkpoint <checkpoint dir or Hub repo id> [--resume]
 
 LeRobot's processor loader (`DataProcessorPipeline.from_pretrained`, which `lerobot-eval`,
-`lerobot-train` and LeRobot's policy server call through `make_pre_post_processors`) builds each
-step of `policy_preprocessor.json` / `policy_postprocessor.json` either by `registry_name` or by
-`"class": "<module>.<name>"`, which it imports and calls with the step's `config`: a checkpoint
-file can name any importable callable, and importing a module runs it. Nothing in LeRobot can be
-told not to. So CR checks the files before anything loads them: `CRPolicy.from_pretrained` refuses
-a checkpoint with any refusal below, and `lerobot-eval` and `lerobot-train` make the policy before
-they load its processors, so they stop there; the policy server checks its checkpoint at start.
+`lerobot-train`, `lerobot-rollout` and LeRobot's policy server call through
+`make_pre_post_processors`) builds each step of `policy_preprocessor.json` /
+`policy_postprocessor.json` by `registry_name` or by `"class": "<module>.<name>"`, which it imports
+and calls with the step's `config`; the step then acts on those values, and its statistics bound
+the actions. So CR checks the files before anything loads them: `CRPolicy.from_pretrained` refuses
+a checkpoint with any refusal below, and `lerobot-eval`, `lerobot-train` and `lerobot-rollout` make
+the policy before they load its processors, so they stop there; the policy server checks its
+checkpoint at start.
 
-A checkpoint passes when
-- config.json is a `cr` policy's (or π0.5's, the base of a warm start), names no file the policy
-  writes (`latent_codes_file` is set on the command line, never by a checkpoint) and keeps each
-  field that scales a call's cost within `COST_LIMITS`;
-- each processor step is named only by a registry name among the steps CR writes (π0.5's own
-  prompt and tokenizer steps too, for a π0.5 base), with a `config` dict and, where it has one, a
-  `state_file` that is a plain `.safetensors` file name of the checkpoint;
-- an adapter's adapter_config.json names a base other than the checkpoint itself, and no regular
-  expression but CR's default targets (PEFT matches them against every module name).
-Safetensors files hold tensors only and are read as such; a config that would build a network over
-twice the size of its weights file is refused before it is built (`checkpoints.refuse_oversized`).
+One rule: a checkpoint passes when it is what CR writes.
+- Every file read from it is a regular file inside it (`checkpoints.checkpoint_file`: no link,
+  FIFO or device); JSON and statistics files are at most `MAX_FILE_BYTES`.
+- config.json decodes as `CRConfig` (as `PI05Config` for a π0.5 base of a warm start), so every
+  field is within its limits (`configuration_cr.cost_refusals`), and its run-time fields
+  (`configuration_cr.RUN_TIME_FIELDS`, how a run acts) are at their defaults: the command line's.
+- Each processor file is, step for step and value for value, what CR's processor factory writes
+  for that config.json and the checkpoint's own statistics (π0.5's factory for a π0.5 base, whose
+  config.json says "pi05"), but for the rename map, which
+  every LeRobot loader replaces with its own `--rename_map`. Its statistics files hold the same
+  keys and shapes, finite, low <= high (`processor_cr.statistics_refusals`).
+- An adapter (adapter_config.json) names a base other than the checkpoint, no regular expression
+  but CR's default targets, and the LoRA rank its weights hold.
+- train_config.json's policy is config.json's (its run-time fields are the run's own command line,
+  as LeRobot recorded it; a latent-codes file aside) and, when the run is resumed, its output_dir
+  is the run that holds the checkpoint.
+Safetensors files hold tensors only; a config that would build a network (adapter included) over
+twice the size of its weights is refused before it is built (`checkpoints.refuse_oversized`).
 """
 
 import json
 import os
-import re
 import sys
+import tempfile
 from pathlib import Path
 
-from .adapters import ADAPTER_CONFIG_FILE, default_targets
+import draccus
+import torch
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
+from safetensors import safe_open
+from safetensors.torch import load_file
+
+from .adapters import ADAPTER_CONFIG_FILE, ADAPTER_WEIGHTS_FILE, default_targets
 from .checkpoints import checkpoint_file
+from .configuration_cr import RUN_TIME_FIELDS, CRConfig, cost_refusals
 
 CONFIG_FILE = "config.json"
+TRAIN_CONFIG_FILE = "train_config.json"
 PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
-CR_STEPS = {
-    PREPROCESSOR_FILE: {
-        "rename_observations_processor", "to_batch_processor", "relative_actions_processor",
-        "normalizer_processor", "cr_prepare_state_tokenizer_processor_step", "cr_tokenizer_processor",
-        "device_processor",
-    },
-    POSTPROCESSOR_FILE: {
-        "unnormalizer_processor", "cr_constant_action_dims_processor", "absolute_actions_processor",
-        "device_processor",
-    },
-}  # fmt: skip
-PI05_STEPS = {PREPROCESSOR_FILE: {"pi05_prepare_state_tokenizer_processor_step", "tokenizer_processor"}}
-STEP_FIELDS = {"registry_name", "config", "state_file"}
+PROCESSOR_FILES = (PREPROCESSOR_FILE, POSTPROCESSOR_FILE)
+MAX_FILE_BYTES = 1 << 20  # a JSON file or a statistics file: CR's are a few KB
+POLICY_TYPES = {"cr": CRConfig, "pi05": PI05Config}
+RENAME_STEP = "rename_observations_processor"
+STATISTICS = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
 CR_TARGET_REGEXES = {default_targets(use_thoughts)["target_modules"] for use_thoughts in (True, False)}
-PLAIN_NAME = re.compile(r"[A-Za-z0-9_.]{1,200}")
-POLICY_TYPES = ("cr", "pi05")
-# The config fields whose value scales one call's time or memory without adding a weight (the
-# chunk's attention mask grows with chunk_size², the thoughts and denoising steps run one after
-# another), each bounded far above π0.5's and CR's values (50 / 16, 10, 200, 2, 224, 32).
-COST_LIMITS = {
-    "chunk_size": 1000, "n_action_steps": 1000, "num_inference_steps": 100, "tokenizer_max_length": 2048,
-    "num_thought_slots": 64, "image_resolution": 1024, "max_state_dim": 1024, "max_action_dim": 1024,
-}  # fmt: skip
+LORA_DEFAULT_RANK = 8  # peft.LoraConfig's r where adapter_config.json has none
+TRAIN_LIMITS = {"batch_size": 65536, "num_workers": 256}
 
 
+# ------------------------------------------------------------------------------ files
 def read_json(path: str, name: str) -> tuple[object, str | None]:
     """The file's JSON value, or a refusal."""
+    if os.path.getsize(path) > MAX_FILE_BYTES:
+        return None, f"{name}: over {MAX_FILE_BYTES} bytes: CR writes a few KB"
     try:
         with open(path, encoding="utf-8") as file:
             return json.load(file), None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as error:
         return None, f"{name}: not readable JSON ({type(error).__name__})"
 
 
-def config_refusals(config) -> list[str]:
-    if not isinstance(config, dict) or config.get("type") not in POLICY_TYPES:
-        return [f"{CONFIG_FILE}: 'type' is not one of {POLICY_TYPES}"]
-    refusals = []
-    if config.get("latent_codes_file"):
-        refusals.append(
-            f"{CONFIG_FILE}: 'latent_codes_file' names a file the policy would write; a checkpoint may "
-            "not choose one: remove it and pass --policy.latent_codes_file=<file> when you evaluate"
-        )
-    for name, limit in COST_LIMITS.items():
-        values = config.get(name)
-        values = values if isinstance(values, list) else [values]
-        if any(type(v) is not int or not 1 <= v <= limit for v in values if v is not None):
-            refusals.append(f"{CONFIG_FILE}: {name!r} is not an int from 1 to {limit}, the most a CR call may cost")  # fmt: skip
-    return refusals
+def read_statistics(path: str, name: str) -> tuple[dict[str, torch.Tensor] | None, str | None]:
+    """A processor's statistics file: its tensors, or a refusal."""
+    if os.path.getsize(path) > MAX_FILE_BYTES:
+        return None, f"{name}: over {MAX_FILE_BYTES} bytes: CR's statistics are a few KB"
+    try:
+        return load_file(path), None
+    except Exception as error:  # safetensors' header or data errors
+        return None, f"{name}: not a safetensors file ({type(error).__name__})"
 
 
-def processor_refusals(pipeline, name: str, policy_type: str) -> list[str]:
-    """Each step of a processor file that LeRobot's loader would build by import or that CR does not write."""
-    if not isinstance(pipeline, dict) or not isinstance(pipeline.get("steps"), list):
-        return [f"{name}: not a processor file (a dict with a 'steps' list)"]
-    allowed = CR_STEPS[name] | (PI05_STEPS.get(name, set()) if policy_type == "pi05" else set())
-    refusals = []
-    for index, step in enumerate(pipeline["steps"]):
-        where = f"{name}: step {index}"
-        if not isinstance(step, dict):
-            refusals.append(f"{where} is not a dict")
-        elif "class" in step:
+def first_line(error: BaseException) -> str:
+    """The first line of the error that caused `error` (draccus wraps the config's own)."""
+    while error.__cause__ is not None or error.__context__ is not None:
+        error = error.__cause__ or error.__context__
+    return (str(error).strip().splitlines() or [type(error).__name__])[0][:300]
+
+
+# ------------------------------------------------------------------------------ config.json
+def decode_config(value, name: str = CONFIG_FILE):
+    """(the config, refusals): config.json's dict decoded as LeRobot decodes it (draccus, with
+    every `__post_init__` check), the limits and the run-time fields checked."""
+    policy_type = value.get("type") if isinstance(value, dict) else None
+    if policy_type not in POLICY_TYPES:
+        return None, [f"{name}: 'type' is not one of {tuple(POLICY_TYPES)}"]
+    fields = {k: v for k, v in value.items() if k != "type"}
+    with tempfile.TemporaryDirectory() as tmp:
+        file = Path(tmp) / CONFIG_FILE
+        file.write_text(json.dumps(fields))
+        try:
+            with draccus.config_type("json"):
+                config = draccus.parse(POLICY_TYPES[policy_type], str(file), args=[])
+        except (Exception, SystemExit) as error:  # draccus exits on what argparse refuses
+            return None, [f"{name}: does not decode as {POLICY_TYPES[policy_type].__name__}: {first_line(error)}"]
+    refusals = [f"{name}: {refusal}" for refusal in cost_refusals(config)]
+    defaults = POLICY_TYPES[policy_type]()
+    for field in RUN_TIME_FIELDS:
+        if field in fields and fields[field] != getattr(defaults, field):
             refusals.append(
-                f"{where} names a class by import path ('class'): LeRobot's loader would import and "
-                "call it; CR's steps are named by 'registry_name' only"
+                f"{name}: {field!r} is set: how a run acts is the command line's, never a checkpoint's: "
+                f"remove it and pass --policy.{field}=... when you run the policy"
             )
-        elif unknown := sorted(set(step) - STEP_FIELDS, key=str):
-            refusals.append(f"{where} has fields {unknown[:5]!r} beyond {sorted(STEP_FIELDS)}"[:300])
-        elif step.get("registry_name") not in allowed:
-            refusals.append(f"{where}: 'registry_name' is not one of the steps CR writes ({sorted(allowed)})")
-        elif not isinstance(step.get("config", {}), dict):
-            refusals.append(f"{where}: 'config' is not a dict")
-        elif "state_file" in step and not is_plain_state_file(step["state_file"]):
-            refusals.append(f"{where}: 'state_file' is not a plain .safetensors file name of the checkpoint")
+    return config, refusals
+
+
+def model_fields(value: dict) -> dict:
+    """A config's fields that say what the model is (the run-time fields and the path it was loaded
+    from aside)."""
+    return {k: v for k, v in value.items() if k not in (*RUN_TIME_FIELDS, "pretrained_path")}
+
+
+# ------------------------------------------------------------------------------ processors
+def expected_processors(config, statistics: dict) -> dict[str, tuple[dict, dict]]:
+    """{file: (its JSON, {state file: {key: shape}})} as the processor factory writes them for
+    `config` and `statistics`: CR's, or π0.5's for a π0.5 checkpoint (a warm start's base)."""
+    if config.type == "pi05":
+        from lerobot.policies.pi05.processor_pi05 import make_pi05_pre_post_processors as factory
+    else:
+        from .processor_cr import make_cr_pre_post_processors as factory
+    expected = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for pipeline in factory(config, statistics):
+            pipeline.save_pretrained(tmp)
+        for name in PROCESSOR_FILES:
+            written = json.loads((Path(tmp) / name).read_text())
+            shapes = {
+                step["state_file"]: {k: tuple(v.shape) for k, v in load_file(Path(tmp) / step["state_file"]).items()}
+                for step in written["steps"]
+                if "state_file" in step
+            }
+            expected[name] = (written, shapes)
+    return expected
+
+
+def unflatten(tensors: dict[str, torch.Tensor]) -> dict[str, dict[str, torch.Tensor]]:
+    """{"action.q01": t} -> {"action": {"q01": t}}, as the normalizer flattens them."""
+    nested: dict[str, dict[str, torch.Tensor]] = {}
+    for key, tensor in tensors.items():
+        feature, _, statistic = key.rpartition(".")
+        nested.setdefault(feature, {})[statistic] = tensor
+    return nested
+
+
+def statistics_shape_refusals(tensors: dict[str, torch.Tensor], config, name: str) -> list[str]:
+    """Each statistic is one LeRobot computes, and a feature config.json declares has it in the
+    feature's shape: (dim,) for a state or an action, (channels, 1, 1) for a camera."""
+    features = {**config.input_features, **config.output_features}
+    refusals = []
+    for key, tensor in tensors.items():
+        feature, _, statistic = key.rpartition(".")
+        if statistic not in STATISTICS:
+            refusals.append(f"{name}: {key[:80]!r} is not a statistic LeRobot computes ({', '.join(STATISTICS)})")
+        elif feature in features and statistic != "count":
+            shape = tuple(features[feature].shape)
+            wanted = (shape[0], 1, 1) if len(shape) == 3 else shape
+            if tuple(tensor.shape) != wanted:
+                refusals.append(f"{name}: {key!r} has shape {tuple(tensor.shape)}; config.json's {feature} implies {wanted}")  # fmt: skip
     return refusals
 
 
-def is_plain_state_file(name) -> bool:
-    return (
-        isinstance(name, str)
-        and name.endswith(".safetensors")
-        and name == os.path.basename(name)
-        and name not in (".", "..")
-        and "\\" not in name
-    )
+def step_refusals(actual, expected: dict, name: str) -> list[str]:
+    """Where a processor file differs from what the factory writes: a step, its registry name,
+    its config (by key) or its state file."""
+    if not isinstance(actual, dict) or not isinstance(actual.get("steps"), list):
+        return [f"{name}: not a processor file (a dict with a 'steps' list)"]
+    wanted = expected["steps"]
+    named = [
+        f"{name}: step {index} is not a dict" if not isinstance(step, dict) else
+        f"{name}: step {index} names a class by import path ('class'): LeRobot's loader would import and call it; CR's steps are named by 'registry_name' only"  # fmt: skip
+        for index, step in enumerate(actual["steps"])
+        if not isinstance(step, dict) or "class" in step
+    ]
+    if named:
+        return named
+    if set(actual) != set(expected) or actual.get("name") != expected.get("name"):
+        return [f"{name}: its fields {sorted(map(str, actual))[:5]} or name are not what CR writes"]
+    if len(actual["steps"]) != len(wanted):
+        return [f"{name}: {len(actual['steps'])} steps; CR writes {len(wanted)} for config.json"]
+    refusals = []
+    for index, (step, want) in enumerate(zip(actual["steps"], wanted, strict=True)):
+        where = f"{name}: step {index}"
+        if set(step) != set(want) or step.get("registry_name") != want["registry_name"]:
+            refusals.append(f"{where} is not CR's {want['registry_name']!r} (its fields or registry name differ)")
+        elif step.get("state_file") != want.get("state_file"):
+            refusals.append(f"{where}: 'state_file' is not {want.get('state_file')!r}, the file CR writes")
+        elif not isinstance(step["config"], dict):
+            refusals.append(f"{where}: 'config' is not a dict")
+        else:
+            config, want_config = dict(step["config"]), dict(want["config"])
+            if want["registry_name"] == RENAME_STEP and is_rename_map(config.get("rename_map")):
+                config["rename_map"] = want_config.get("rename_map")  # every loader sets its own
+            if differ := sorted(k for k in set(config) | set(want_config) if config.get(k, ...) != want_config.get(k, ...)):  # fmt: skip
+                refusals.append(f"{where} ({want['registry_name']}): 'config' differs from what CR writes for config.json in {[str(k)[:40] for k in differ[:5]]}")  # fmt: skip
+    return refusals
 
 
-def adapter_refusals(adapter, name_or_path: str) -> list[str]:
+def is_rename_map(value) -> bool:
+    return isinstance(value, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in value.items())
+
+
+def processor_report(name_or_path, hub_kwargs: dict, config, files: dict) -> dict[str, list[str]]:
+    """{processor file: refusals} for the processor files `files` holds (their JSON values)."""
+    from .processor_cr import statistics_refusals
+
+    results = {name: [] for name in PROCESSOR_FILES if name in files}
+    statistics, tensors_of = None, {}
+    for name in results:
+        steps = files[name].get("steps") if isinstance(files[name], dict) else None
+        for step in steps if isinstance(steps, list) else []:
+            state = step.get("state_file") if isinstance(step, dict) else None
+            if not isinstance(state, str) or state in tensors_of:
+                continue
+            if os.path.basename(state) != state or state in ("", ".", ".."):
+                results[name].append(f"{name}: 'state_file' is not a plain file name of the checkpoint")
+                continue
+            try:
+                path = checkpoint_file(name_or_path, state, hub_kwargs, required=True)
+            except (FileNotFoundError, ValueError) as error:
+                results[name].append(f"{name}: {first_line(error)}")
+                continue
+            tensors, unreadable = read_statistics(path, state)
+            if unreadable:
+                results[name].append(unreadable)
+                continue
+            tensors_of[state] = tensors
+            results[name] += statistics_shape_refusals(tensors, config, state)
+            results[name] += statistics_refusals(unflatten(tensors), state)
+            if name == POSTPROCESSOR_FILE and "unnormalizer" in state:
+                statistics = unflatten(tensors)
+    if any(results.values()) or config is None:
+        return results
+    if statistics is None:
+        statistics = next((unflatten(t) for t in tensors_of.values()), None)
+    try:
+        expected = expected_processors(config, statistics)
+    except Exception as error:  # π0.5's factory downloads its tokenizer
+        return {name: [f"{name}: cannot build the processors CR would write to compare ({first_line(error)})"] for name in results}  # fmt: skip
+    for name in results:
+        written, shapes = expected[name]
+        results[name] += step_refusals(files[name], written, name)
+        for state, wanted in shapes.items():
+            held = {k: tuple(v.shape) for k, v in tensors_of.get(state, {}).items()}
+            if state in tensors_of and held != wanted:
+                results[name].append(f"{state}: its keys or shapes are not those CR writes with the checkpoint's statistics")  # fmt: skip
+    return results
+
+
+# ------------------------------------------------------------------------------ adapters
+def adapter_refusals(adapter, name_or_path: str, hub_kwargs: dict | None = None) -> list[str]:
     """The base must be another checkpoint; PEFT runs each regular expression of the config over
     every module name, and a stranger's may never end (catastrophic backtracking holds the GIL):
-    only CR's default targets are a regex, other targets a list of module names."""
+    only CR's default targets are a regex, other targets a list of module names. A LoRA rank must
+    be the one the adapter weights hold (PEFT allocates r before any weight is read)."""
     base = adapter.get("base_model_name_or_path") if isinstance(adapter, dict) else None
     if not isinstance(base, str) or not base:
         return [f"{ADAPTER_CONFIG_FILE}: 'base_model_name_or_path' names no base"]
     if same_checkpoint(base, name_or_path):
         return [f"{ADAPTER_CONFIG_FILE}: 'base_model_name_or_path' names the checkpoint itself"]
-    return pattern_refusals(adapter)
+    return pattern_refusals(adapter) or rank_refusals(adapter, name_or_path, hub_kwargs or {})
 
 
 def pattern_refusals(adapter: dict) -> list[str]:
@@ -149,8 +288,35 @@ def pattern_refusals(adapter: dict) -> list[str]:
     return refusals
 
 
+def rank_refusals(adapter: dict, name_or_path: str, hub_kwargs: dict) -> list[str]:
+    """A LoRA config's r against the shapes of adapter_model.safetensors: lora_A (r, in), lora_B (out, r)."""
+    if adapter.get("peft_type") != "LORA":
+        return []
+    rank = adapter.get("r", LORA_DEFAULT_RANK)
+    if type(rank) is not int or rank < 1:
+        return [f"{ADAPTER_CONFIG_FILE}: 'r' is not a positive int"]
+    try:
+        path = checkpoint_file(name_or_path, ADAPTER_WEIGHTS_FILE, hub_kwargs, required=False)
+        if path is None:
+            return []  # the adapter loader names the missing file
+        with safe_open(path, framework="pt") as weights:
+            ranks = {
+                shape[0] if ".lora_A." in key else shape[1]
+                for key in weights.keys()
+                if ".lora_A." in key or ".lora_B." in key
+                for shape in [weights.get_slice(key).get_shape()]
+            }
+    except Exception as error:
+        return [f"{ADAPTER_WEIGHTS_FILE}: {first_line(error)}"]
+    if ranks != {rank}:
+        return [f"{ADAPTER_CONFIG_FILE}: 'r' is {rank}; {ADAPTER_WEIGHTS_FILE} holds LoRA weights of rank {sorted(ranks)[:5]}"]  # fmt: skip
+    return []
+
+
 def is_list_of_names(value) -> bool:
-    return isinstance(value, list | tuple | set) and all(isinstance(v, str) and PLAIN_NAME.fullmatch(v) for v in value)
+    return isinstance(value, list | tuple | set) and all(
+        isinstance(v, str) and 0 < len(v) <= 200 and all(c.isalnum() or c in "_." for c in v) for v in value
+    )
 
 
 def same_checkpoint(a: str, b: str) -> bool:
@@ -159,53 +325,104 @@ def same_checkpoint(a: str, b: str) -> bool:
     return a.rstrip("/") == b.rstrip("/")
 
 
-def report(name_or_path, hub_kwargs: dict | None = None) -> dict[str, list[str]]:
-    """{file: refusals} for each file of the checkpoint that names code, a file or a checkpoint;
-    an empty list is a file that passed. Files it does not have are not listed."""
+# ------------------------------------------------------------------------------ train_config.json
+def train_config_refusals(value, config_value, checkpoint_dir: str, resuming: bool) -> list[str]:
+    """A run's train_config.json (LeRobot writes it beside config.json): its policy is config.json's
+    but for the run-time fields of the run itself, it writes no latent-codes file, its batch and
+    workers are within `TRAIN_LIMITS`, and resumed, its output_dir is the run holding the checkpoint
+    (<output_dir>/checkpoints/<step>/pretrained_model)."""
+    name = TRAIN_CONFIG_FILE
+    if not isinstance(value, dict) or not isinstance(value.get("policy"), dict):
+        return [f"{name}: not LeRobot's train config (a dict with a 'policy' dict)"]
+    policy = value["policy"]
+    _, refusals = decode_config({k: v for k, v in policy.items() if k not in RUN_TIME_FIELDS}, f"{name}: policy")
+    if policy.get("latent_codes_file") is not None:
+        refusals.append(f"{name}: policy 'latent_codes_file' names a file the run would write: remove it")
+    if not refusals and isinstance(config_value, dict) and model_fields(policy) != model_fields(config_value):
+        differ = sorted(k for k in model_fields(policy) | model_fields(config_value) if policy.get(k, ...) != config_value.get(k, ...))  # fmt: skip
+        refusals.append(f"{name}: its policy is not the checkpoint's config.json (they differ in {[str(k)[:40] for k in differ[:5]]})")  # fmt: skip
+    for field, limit in TRAIN_LIMITS.items():
+        if field in value and not (type(value[field]) is int and 0 <= value[field] <= limit):
+            refusals.append(f"{name}: {field!r} is not an int from 0 to {limit}")
+    if resuming:
+        state = Path(checkpoint_dir).resolve().parent / "training_state"
+        for entry in sorted(state.iterdir()) if state.is_dir() else []:
+            if not entry.is_symlink() and entry.is_file():
+                continue
+            refusals.append(f"training_state/{entry.name[:80]}: not a regular file (a link, FIFO or device): the resumed run would read it")  # fmt: skip
+        run = Path(checkpoint_dir).resolve().parents[2]
+        output_dir = value.get("output_dir")
+        if not isinstance(output_dir, str) or Path(output_dir).resolve() != run:
+            refusals.append(
+                f"{name}: 'output_dir' is not {run}, the run that holds this checkpoint: a resumed run "
+                f"writes its checkpoints there; set it to {run} in {name}"
+            )
+    return refusals
+
+
+# ------------------------------------------------------------------------------ the checkpoint
+def report(name_or_path, hub_kwargs: dict | None = None, resuming: bool = False) -> dict[str, list[str]]:
+    """{file: refusals} for each file of the checkpoint that says what it is or how it loads; an
+    empty list is a file that passed. Files it does not have are not listed."""
     hub_kwargs = hub_kwargs or {}
     name_or_path = str(name_or_path)
-    found = {
-        name: checkpoint_file(name_or_path, name, hub_kwargs, required=False)
-        for name in (CONFIG_FILE, PREPROCESSOR_FILE, POSTPROCESSOR_FILE, ADAPTER_CONFIG_FILE)
-    }
-    results, policy_type = {}, None
-    for name, path in found.items():
+    names = [CONFIG_FILE, *PROCESSOR_FILES, ADAPTER_CONFIG_FILE]
+    if os.path.isdir(name_or_path):
+        names.append(TRAIN_CONFIG_FILE)  # a local run's; a Hub repo is resumed through a local copy
+    results, values = {}, {}
+    for name in names:
+        try:
+            path = checkpoint_file(name_or_path, name, hub_kwargs, required=False)
+        except ValueError as error:  # not a regular file of the checkpoint
+            results[name] = [f"{name}: {first_line(error)}"]
+            continue
         if path is None:
             continue
-        value, unreadable = read_json(path, name)
-        if unreadable:
-            results[name] = [unreadable]
-        elif name == CONFIG_FILE:
-            results[name] = config_refusals(value)
-            policy_type = value.get("type") if isinstance(value, dict) else None
-        elif name == ADAPTER_CONFIG_FILE:
-            results[name] = adapter_refusals(value, name_or_path)
-        else:
-            results[name] = processor_refusals(value, name, policy_type)
+        values[name], unreadable = read_json(path, name)
+        results[name] = [unreadable] if unreadable else []
+    config = None
+    if CONFIG_FILE in values and not results[CONFIG_FILE]:
+        config, results[CONFIG_FILE] = decode_config(values[CONFIG_FILE])
+    processors = {name: values[name] for name in PROCESSOR_FILES if name in values and not results[name]}
+    if config is not None and not results[CONFIG_FILE]:
+        results |= processor_report(name_or_path, hub_kwargs, config, processors)
+    if ADAPTER_CONFIG_FILE in values and not results[ADAPTER_CONFIG_FILE]:
+        results[ADAPTER_CONFIG_FILE] = adapter_refusals(values[ADAPTER_CONFIG_FILE], name_or_path, hub_kwargs)
+    if TRAIN_CONFIG_FILE in values and not results[TRAIN_CONFIG_FILE]:
+        results[TRAIN_CONFIG_FILE] = train_config_refusals(values[TRAIN_CONFIG_FILE], values.get(CONFIG_FILE), name_or_path, resuming)  # fmt: skip
     return results
 
 
-def refuse_unsafe(name_or_path, hub_kwargs: dict | None = None) -> None:
+def checkpoint_type(name_or_path, hub_kwargs: dict | None = None) -> str | None:
+    """config.json's policy type (a checkpoint `report` passed)."""
+    path = checkpoint_file(str(name_or_path), CONFIG_FILE, hub_kwargs or {}, required=False)
+    value = read_json(path, CONFIG_FILE)[0] if path else None
+    return value.get("type") if isinstance(value, dict) else None
+
+
+def refuse_unsafe(name_or_path, hub_kwargs: dict | None = None, resuming: bool = False) -> None:
     """Raise ValueError, naming each file and field, unless the checkpoint passes `report`."""
-    if refusals := [line for lines in report(name_or_path, hub_kwargs).values() for line in lines]:
+    if refusals := [line for lines in report(name_or_path, hub_kwargs, resuming).values() for line in lines]:
         raise ValueError(
-            f"Refusing to load {name_or_path}: loading it would run or write what its files name "
+            f"Refusing to load {name_or_path}: it is not what CR writes "
             f"(python -m lerobot_policy_cr.check_checkpoint {name_or_path}):\n  " + "\n  ".join(refusals)
         )
 
 
 def main(argv: list[str] | None = None) -> int:
     """Print each file's verdict; exit status 1 when any file is refused."""
-    args = sys.argv[1:] if argv is None else argv
+    args = sys.argv[1:] if argv is None else list(argv)
+    resuming = "--resume" in args
+    args = [a for a in args if a != "--resume"]
     if len(args) != 1:
         print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
         return 2
-    results = report(args[0])
+    results = report(args[0], resuming=resuming)
     if not results:
         print(f"{args[0]} holds no {CONFIG_FILE}, processor file or {ADAPTER_CONFIG_FILE}: not a checkpoint")
         return 1
     for name, refusals in results.items():
-        print(f"{name}: " + ("passes: loading it runs nothing beyond CR's steps" if not refusals else "REFUSED"))
+        print(f"{name}: " + ("passes: it is what CR writes" if not refusals else "REFUSED"))
         for refusal in refusals:
             print(f"  {refusal}")
     return 1 if any(results.values()) else 0

@@ -11,14 +11,14 @@ dataset's stats (π0.5's processors of a `lerobot/pi05_base` warm start included
 """
 
 import argparse
+import sys
 
 from lerobot.datasets import LeRobotDatasetMetadata
+from lerobot.datasets.io_utils import write_stats
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot.datasets.io_utils import write_stats
-
 from .configuration_cr import CRConfig
-from .processor_cr import repair_degenerate_quantiles
+from .processor_cr import repair_degenerate_quantiles, statistics_refusals
 
 QUANTILE_FIX = (
     "python -m lerobot.scripts.augment_dataset_quantile_stats --repo-id={repo_id} --root=<dataset root>"
@@ -28,6 +28,38 @@ QUANTILE_FIX = (
 def _names(feature: dict) -> list[str]:
     names = feature.get("names") or []
     return [n for group in names.values() for n in group] if isinstance(names, dict) else list(names)
+
+
+def meta_refusals(meta: LeRobotDatasetMetadata) -> list[str]:
+    """One line per malformed field of the dataset's meta/ files that CR reads: the features (each a
+    dict with a dtype and a shape of positive ints, names a list or a dict of lists), fps, the
+    statistics (finite, low <= high, a state's and an action's of the feature's length)."""
+    refusals = []
+    features = meta.features
+    if not isinstance(features, dict):
+        return ["meta/info.json: 'features' is not a dict"]
+    for key, feature in features.items():
+        shape = feature.get("shape") if isinstance(feature, dict) else None
+        names = feature.get("names") if isinstance(feature, dict) else None
+        if not isinstance(feature, dict) or not isinstance(feature.get("dtype"), str):
+            refusals.append(f"meta/info.json: feature {str(key)[:80]!r} has no 'dtype' string")
+        elif not (isinstance(shape, list | tuple) and shape and all(type(n) is int and n > 0 for n in shape)):
+            refusals.append(f"meta/info.json: feature {key!r} 'shape' is not a list of positive ints")
+        elif not (names is None or isinstance(names, list) or isinstance(names, dict) and all(isinstance(g, list) for g in names.values())):  # fmt: skip
+            refusals.append(f"meta/info.json: feature {key!r} 'names' is not a list or a dict of lists")
+    if not (isinstance(meta.fps, int | float) and not isinstance(meta.fps, bool) and meta.fps > 0):
+        refusals.append("meta/info.json: 'fps' is not a positive number")
+    stats = meta.stats or {}
+    if not isinstance(stats, dict):
+        return refusals + ["meta/stats.json: not a dict of statistics"]
+    refusals += statistics_refusals(stats, "meta/stats.json")
+    for key in (OBS_STATE, ACTION):
+        shape = features[key].get("shape") if isinstance(features.get(key), dict) else None
+        shape = shape if isinstance(shape, list | tuple) and shape and type(shape[0]) is int else None
+        for name, values in (stats.get(key) if isinstance(stats.get(key), dict) else {}).items():
+            if name != "count" and shape and hasattr(values, "__len__") and len(values) != shape[0]:
+                refusals.append(f"meta/stats.json: '{key}' {name} has {len(values)} values; the feature has {shape[0]} dims")  # fmt: skip
+    return refusals
 
 
 def describe(meta: LeRobotDatasetMetadata, config: CRConfig) -> list[str]:
@@ -105,7 +137,9 @@ def describe(meta: LeRobotDatasetMetadata, config: CRConfig) -> list[str]:
     return lines
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
+    """Print the report; exit status 1, with one line per malformed field, when meta/ is not
+    what LeRobot writes or its statistics are not finite."""
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -129,13 +163,22 @@ def main(argv: list[str] | None = None) -> None:
         empty_cameras=args.empty_cameras,
         device="cpu",
     )
-    meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+    try:
+        meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+    except Exception as error:  # LeRobot's reader: a missing or malformed meta/ file
+        message = (str(error).strip().splitlines() or [""])[0][:200]
+        print(f"! {args.repo_id}: its meta/ files cannot be read ({type(error).__name__}: {message})", file=sys.stderr)  # fmt: skip
+        return 1
+    if refusals := meta_refusals(meta):
+        print("\n".join(f"! {line}" for line in refusals), file=sys.stderr)
+        return 1
     if args.repair_quantiles:
         write_stats(repair_degenerate_quantiles(meta.stats), meta.root)
         meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
         print(f"repaired degenerate q01/q99 in {meta.root / 'meta' / 'stats.json'}")
     print("\n".join(describe(meta, config)))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -18,9 +18,11 @@ teacher starts as the loaded student.
 """
 
 import copy
+import dataclasses
 import logging
 import math
 import os
+import stat
 from pathlib import Path
 
 import torch
@@ -39,6 +41,7 @@ from .adapters import (
     add_adapter,
     load_adapter_state,
 )
+from .configuration_cr import RUN_TIME_FIELDS
 
 STUDENT_FILE = "model.safetensors"
 TEACHER_FILE = "teacher.safetensors"
@@ -54,9 +57,14 @@ HUB_KWARGS = ("revision", "cache_dir", "token", "force_download", "local_files_o
 
 # ------------------------------------------------------------------------------------ writing
 def save_inference_files(policy, directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
-    """config.json and the student: model.safetensors, or with an adapter PEFT's
-    adapter_config.json and adapter_model.safetensors beside policy_buffers.safetensors."""
-    policy.config._save_pretrained(directory)
+    """config.json, with the run-time fields at their defaults (how a run acts is its command
+    line's, `configuration_cr.RUN_TIME_FIELDS`), and the student: model.safetensors, or with an
+    adapter PEFT's adapter_config.json and adapter_model.safetensors beside policy_buffers.safetensors."""
+    defaults = {f.name: f.default for f in dataclasses.fields(policy.config) if f.name in RUN_TIME_FIELDS}
+    config = copy.copy(policy.config)
+    for name, value in defaults.items():
+        setattr(config, name, value)
+    config._save_pretrained(directory)
     state_dict = state_dict if state_dict is not None else policy.state_dict()
     student = {k: v for k, v in state_dict.items() if not k.startswith("teacher.")}
     peft_config = adapter_config(policy.model)
@@ -96,7 +104,7 @@ def load_policy(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwa
     if checkpoint_file(name_or_path, ADAPTER_CONFIG_FILE, hub_kwargs, required=False):
         return load_adapter_checkpoint(policy_class, name_or_path, config, hub_kwargs, policy_kwargs)
     student_file = checkpoint_file(name_or_path, STUDENT_FILE, hub_kwargs, required=True)
-    refuse_oversized(policy_class, config, policy_kwargs, student_file)
+    refuse_oversized(policy_class, config, policy_kwargs, [student_file])
     policy = policy_class(config, **policy_kwargs)
     load_student_state(policy, load_file(student_file), name_or_path)
     if config.verification_enabled:
@@ -104,22 +112,27 @@ def load_policy(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwa
     return policy
 
 
-def refuse_oversized(policy_class, config, policy_kwargs: dict, student_file: str) -> None:
+def refuse_oversized(policy_class, config, policy_kwargs: dict, weight_files: list[str], peft_config=None) -> None:
     """Refuse, before anything is allocated, a config that builds a network of more than twice the
-    elements of its weights file (counted on the meta device and in the file's header): a few
-    changed digits of a checkpoint's config.json (vocab_size, latent_dim) would otherwise have the
-    loader claim all memory before the strict load finds the mismatch. Twice leaves room for what
-    a warm start adds (the thought interface, the embedding π0.5's file stores once)."""
+    elements of its weights files (counted on the meta device, with the adapter of `peft_config`
+    injected, and in the files' headers): a few changed digits of a checkpoint's config.json
+    (vocab_size, latent_dim) or adapter_config.json (r) would otherwise have the loader claim all
+    memory before the strict load finds the mismatch. Twice leaves room for what a warm start adds
+    (the thought interface, the embedding π0.5's file stores once)."""
     on_meta = copy.copy(config)
     on_meta.device = "meta"
     with torch.random.fork_rng(devices=[]), torch.device("meta"):  # the run's random stream untouched
         shell = policy_class(on_meta, **policy_kwargs)
+        if peft_config is not None:
+            add_adapter(shell.model, copy.deepcopy(peft_config))
     needed = sum(t.numel() for t in shell.state_dict().values())
-    with safe_open(student_file, framework="pt") as weights:
-        held = sum(math.prod(weights.get_slice(k).get_shape()) for k in weights.keys())
+    held = 0
+    for file in weight_files:
+        with safe_open(file, framework="pt") as weights:
+            held += sum(math.prod(weights.get_slice(k).get_shape()) for k in weights.keys())
     if needed > 2 * held + 2**20:
         raise ValueError(
-            f"The config describes a network of {needed:,} elements; {student_file} holds {held:,}: "
+            f"The config describes a network of {needed:,} elements; {', '.join(weight_files)} hold {held:,}: "
             "the config does not belong to these weights (refused before building it)"
         )
 
@@ -173,6 +186,8 @@ def load_adapter_checkpoint(policy_class, name_or_path, config, hub_kwargs: dict
             f"The base {base} that {files[ADAPTER_CONFIG_FILE]} names holds an adapter itself: "
             "an adapter goes on a checkpoint without one"
         )
+    base_weights = checkpoint_file(base, STUDENT_FILE, {}, required=True)
+    refuse_oversized(policy_class, config, policy_kwargs, [base_weights, files[ADAPTER_WEIGHTS_FILE]], peft_config)
     policy = load_policy(policy_class, base, config, {}, policy_kwargs)
     add_adapter(policy.model, peft_config)
     load_adapter_state(policy.model, load_file(files[ADAPTER_WEIGHTS_FILE]), files[ADAPTER_WEIGHTS_FILE])
@@ -195,16 +210,19 @@ def checkpoint_file(name_or_path, filename: str, hub_kwargs: dict, required: boo
     file is optional and known to be absent: the directory lacks it, the Hub answers that the
     repo has no such file, or (offline) the Hub cache recorded that answer. Any other failure
     (offline and not cached, a network or permission error) is an error: an optional file that
-    cannot be read must not silently start a fresh teacher."""
+    cannot be read must not silently start a fresh teacher.
+
+    The file must be a regular file of the checkpoint (`refuse_irregular`): a ValueError otherwise."""
     if os.path.isdir(name_or_path):
         path = os.path.join(name_or_path, filename)
-        if os.path.isfile(path):
+        if os.path.lexists(path):
+            refuse_irregular(path, filename, inside=None)
             return path
         if required:
             raise FileNotFoundError(f"{filename} not found in the checkpoint directory {name_or_path}")
         return None
     try:
-        return hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs)
+        path = hf_hub_download(repo_id=str(name_or_path), filename=filename, **hub_kwargs)
     except Exception as error:
         if not required and repo_lacks_file(error, str(name_or_path), filename, hub_kwargs):
             return None
@@ -215,6 +233,23 @@ def checkpoint_file(name_or_path, filename: str, hub_kwargs: dict, required: boo
             "Offline, pass a local directory that holds it: --policy.pretrained_path=<dir> "
             "(or --policy.path=<dir> for lerobot-eval)."
         ) from error
+    refuse_irregular(path, filename, inside=Path(path).parents[2])  # <repo cache>/snapshots/<revision>/<file>
+    return path
+
+
+def refuse_irregular(path: str, filename: str, inside: Path | None) -> None:
+    """Raise ValueError unless `path` is a regular file, checked without following a link: a link
+    reads a file from outside the checkpoint, and opening a FIFO or a device blocks or never ends.
+    A Hub download is the cache's link to its blob: followed, it must stay `inside` the repo's cache."""
+    if inside is not None and os.path.islink(path):
+        target = Path(os.path.realpath(path))
+        if not target.is_relative_to(Path(os.path.realpath(inside))):
+            raise ValueError(f"{filename} is a link out of the Hub cache's repo folder: not a file of the checkpoint")
+        path = str(target)
+    mode = os.lstat(path).st_mode
+    if not stat.S_ISREG(mode):
+        kind = "a symlink" if stat.S_ISLNK(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a regular file"
+        raise ValueError(f"{filename} is {kind}: a checkpoint's files are regular files inside it (copy the file in)")
 
 
 def repo_lacks_file(error: Exception, repo_id: str, filename: str, hub_kwargs: dict) -> bool:

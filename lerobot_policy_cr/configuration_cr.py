@@ -15,6 +15,31 @@ from .tiny_tokenizer import PACKAGED_TOKENIZER
 
 PALIGEMMA_VOCAB_SIZE = 257152
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
+# The fields whose value scales one call's time or memory without adding a weight (the chunk's
+# attention mask grows with chunk_size², the thoughts and denoising steps run one after another),
+# each bounded far above π0.5's and CR's values (50 / 16, 10, 200, 2, 224, 32): a config decoded
+# from any file (config.json, a resumed train_config.json) or command line stays within them.
+COST_LIMITS = {
+    "chunk_size": 1000, "n_action_steps": 1000, "num_inference_steps": 100, "tokenizer_max_length": 2048,
+    "num_thought_slots": 64, "image_resolution": 1024, "max_state_dim": 1024, "max_action_dim": 1024,
+    "action_chunk_len": 1000, "action_stride": 1000,
+}  # fmt: skip
+# The fields that choose how a run acts, not what the model is: the command line's, never a
+# checkpoint's. CR writes them at their defaults (`checkpoints.save_inference_files`) and refuses a
+# config.json that sets them (`check_checkpoint.py`).
+RUN_TIME_FIELDS = ("compile_model", "compile_mode", "latent_codes_file", "action_margin", "out_of_bound_actions")
+OUT_OF_BOUND_CHOICES = ("refuse", "count")
+
+
+def cost_refusals(config) -> list[str]:
+    """Each field of `COST_LIMITS` that is not an int (or a list of ints) from 1 to its limit."""
+    refusals = []
+    for name, limit in COST_LIMITS.items():
+        values = getattr(config, name, None)
+        values = list(values) if isinstance(values, list | tuple) else [values]
+        if any(type(v) is not int or not 1 <= v <= limit for v in values if v is not None):
+            refusals.append(f"{name!r} is not an int from 1 to {limit}, the most a CR call may cost")
+    return refusals
 
 
 @PreTrainedConfig.register_subclass("cr")
@@ -99,12 +124,26 @@ class CRConfig(PI05Config):
     # (e.g. next to lerobot-eval's outputs) for the diagnostics.
     latent_codes_file: str | None = None
 
+    # The action bound (`action_bound.ActionBound`): a policy loaded from a checkpoint checks every
+    # action it computes against [low - m (high - low), high + m (high - low)] of the checkpoint's
+    # action statistics (min/max, else q01/q99), m = action_margin. An action outside it, or not
+    # finite: "refuse" raises `ActionOutOfBound` (the chunk never leaves the policy: a robot never
+    # gets it); "count" lets the chunk through and logs how many were outside (simulated evaluation).
+    action_margin: float = 0.1
+    out_of_bound_actions: str = "refuse"
+
     # None: PaliGemma's tokenizer and vocabulary, or the packaged tiny one for the small sizes.
     tokenizer_name: str | None = None
     vocab_size: int | None = None
 
     def __post_init__(self):
         PreTrainedConfig.__post_init__(self)  # PI05Config's own check rejects the tiny variant.
+        if refusals := cost_refusals(self):
+            raise ValueError("policy: " + "; ".join(refusals))
+        if not (type(self.action_margin) in (int, float) and 0 <= self.action_margin <= 100):
+            raise ValueError(f"policy.action_margin={self.action_margin!r} must be a number from 0 to 100 (a fraction of the action range)")  # fmt: skip
+        if self.out_of_bound_actions not in OUT_OF_BOUND_CHOICES:
+            raise ValueError(f"policy.out_of_bound_actions={self.out_of_bound_actions!r}: choose one of {OUT_OF_BOUND_CHOICES}")  # fmt: skip
         for name in ("paligemma_variant", "action_expert_variant"):
             if getattr(self, name) not in GEMMA_VARIANTS:
                 raise ValueError(

@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import torch
 import torch.distributed as dist
+from lerobot.configs import parser
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
@@ -33,10 +34,11 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from lerobot.utils.import_utils import require_package
 from torch import Tensor, nn
 
+from .action_bound import POSTPROCESSOR_FILE, ActionBound, BoundCounter
 from .adapters import adapter_config, add_adapter, check_same_adapter, default_targets
 from .backbone import CRPaliGemmaWithExpert, gemma_config
-from .check_checkpoint import pattern_refusals, refuse_unsafe
-from .checkpoints import HUB_KWARGS, load_policy, save_training_checkpoint
+from .check_checkpoint import checkpoint_type, pattern_refusals, refuse_unsafe
+from .checkpoints import HUB_KWARGS, checkpoint_file, load_policy, save_training_checkpoint
 from .compiling import compiled
 from .configuration_cr import CRConfig
 from .hub import model_card, push_folder, write_hub_folder
@@ -402,6 +404,10 @@ class CRPolicy(PI05Policy):
         if not config.use_thoughts:
             logging.info("CR: use_thoughts=false, an action-only chunked π0.5 (no WAE, no teacher).")
         self.latest_latent_codes: Tensor | None = None
+        # The checkpoint's action bound (`action_bound.py`): set by `from_pretrained`, dropped when
+        # the policy trains (its actions are then no longer the checkpoint's).
+        self.action_bound: ActionBound | None = None
+        self.bound_counter = BoundCounter()
         self.to(config.device)
         self.reset()
 
@@ -560,6 +566,9 @@ class CRPolicy(PI05Policy):
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """L = L_fm + lambda_rec L_rec + lambda_mmd MMD + lambda_verify L_verify: a scalar, or (B,)
         per sample for reduction="none". The dict holds each term's batch mean for logging."""
+        if self.action_bound is not None:
+            logging.info("CR: training: the loaded checkpoint's action bound no longer applies to this policy")
+            self.action_bound = None
         losses, thoughts = self.compute_losses(batch)
         weights = self.loss_weights()
         per_sample = sum(weights[name] * loss for name, loss in losses.items())
@@ -575,7 +584,8 @@ class CRPolicy(PI05Policy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """(B, H, action_dim) actions; `noise` (B, H, max_action_dim) may be given, and the RTC
-        arguments `inference_delay`, `prev_chunk_left_over`, `execution_horizon`."""
+        arguments `inference_delay`, `prev_chunk_left_over`, `execution_horizon`. A policy with an
+        `action_bound` checks the chunk first (`config.out_of_bound_actions`: refuse or count)."""
         self.eval()
         observation = self.observation(batch)
         if self.config.compile_model:  # max-autotune on CUDA replays CUDA graphs: a new step each call
@@ -587,7 +597,10 @@ class CRPolicy(PI05Policy):
         self.latest_latent_codes = codes
         if self.config.latent_codes_file and thoughts is not None:
             self._append_latent_codes()
-        return actions[:, :, : self.config.output_features[ACTION].shape[0]]
+        actions = actions[:, :, : self.config.output_features[ACTION].shape[0]]
+        if self.action_bound is not None:
+            self.bound_counter.check(self.action_bound, actions, self.config.out_of_bound_actions)
+        return actions
 
     def reset(self):
         """Clear the action queue (called when an episode starts); counts episodes for the codes file."""
@@ -676,10 +689,13 @@ class CRPolicy(PI05Policy):
         hub_kwargs = {k: kwargs.pop(k) for k in HUB_KWARGS if k in kwargs}
         for unused in ("strict", "proxies", "resume_download"):
             kwargs.pop(unused, None)
-        refuse_unsafe(pretrained_name_or_path, hub_kwargs)
+        refuse_unsafe(pretrained_name_or_path, hub_kwargs, resuming=parser.parse_arg("resume") == "true")
         if config is None:
             config = CRConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
         policy = load_policy(cls, pretrained_name_or_path, config, hub_kwargs, kwargs)
+        has_processors = checkpoint_file(pretrained_name_or_path, POSTPROCESSOR_FILE, hub_kwargs, required=False)
+        if has_processors and checkpoint_type(pretrained_name_or_path, hub_kwargs) == "cr":  # π0.5's: a base
+            policy.action_bound = ActionBound.of_checkpoint(pretrained_name_or_path, config.action_margin, hub_kwargs)
         policy.to(config.device)
         policy.eval()
         return policy

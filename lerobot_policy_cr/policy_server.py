@@ -8,7 +8,7 @@ policy_server` imports no plugin, loads whatever checkpoint a client names, unpi
 send and serves whoever asks. This entry point runs LeRobot's `PolicyServer` and changes what it
 loads, reads, whom it serves and what it sends:
 - at start, the checkpoint of `--policy_path` is checked file by file (`check_checkpoint.py`):
-  loading it imports nothing a file names; the action bound comes from its statistics;
+  it is what CR writes; the action bound comes from its statistics (`action_bound.py`);
 - every message is decoded by `safe_pickle.loads` (nothing in it is executed) and checked against
   the served checkpoint (`server_checks.py`): the checkpoint, policy type and device are the
   server's (`--policy_path`, `--device`), the features are exactly the checkpoint's and renamed
@@ -26,8 +26,9 @@ loads, reads, whom it serves and what it sends:
   are checked (others: RESOURCE_EXHAUSTED);
   an observation stream is bounded in size (`--max_observation_mb`) and time
   (`--observation_timeout_s`);
-- a chunk is sent only when every action is finite and within the checkpoint's action bound
-  (`ActionBound`, `--action_margin`); otherwise it is logged and not sent.
+- a chunk is sent only when every action the policy computed is finite and within the checkpoint's
+  action bound (`ActionBound`, `--action_margin`): the policy refuses it otherwise, whatever
+  `out_of_bound_actions` the checkpoint's command line would choose; the reason is logged.
 LeRobot's instructions handler then runs as it is, on bytes this server pickled from the checked
 `RemotePolicyConfig`; a checked observation goes straight to LeRobot's queue (`_enqueue_observation`).
 It binds loopback (`localhost`) unless `--host` says otherwise. Without changing LeRobot's client
@@ -50,22 +51,19 @@ from lerobot.async_inference.configs import PolicyServerConfig
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
 from lerobot.async_inference.policy_server import PolicyServer
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.policies.factory import make_pre_post_processors
 from lerobot.transport import services_pb2, services_pb2_grpc
 from lerobot.transport.utils import CHUNK_SIZE
 
 import lerobot_policy_cr  # noqa: F401  registers the cr config and processor steps
 from lerobot_policy_cr import safe_pickle
+from lerobot_policy_cr.action_bound import ActionBound, ActionOutOfBound
 from lerobot_policy_cr.check_checkpoint import refuse_unsafe
 from lerobot_policy_cr.processor_cr import CRTokenizerProcessorStep
 from lerobot_policy_cr.server_checks import (
-    ActionBound,
     RefusedCall,
     UnsafeChunk,
-    check_chunk,
     check_instructions,
     check_observation,
-    state_of,
 )
 
 TransferState = services_pb2.TransferState
@@ -248,9 +246,7 @@ class CRPolicyServer(PolicyServer):
             raise ValueError(
                 f"--policy_path={config.policy_path} holds a {self.served.type!r} policy, not 'cr'"
             )
-        self.bound = ActionBound.of(
-            *make_pre_post_processors(self.served, pretrained_path=config.policy_path), config.action_margin
-        )
+        self.bound = ActionBound.of_checkpoint(config.policy_path, config.action_margin)
         self.state_lock = threading.RLock()
         self.checking = threading.Semaphore(1)  # one worker at most checks a free server's instructions
         self.call = threading.local()  # the ticket of the call this thread serves
@@ -306,6 +302,8 @@ class CRPolicyServer(PolicyServer):
                     return services_pb2.Empty()
                 super().SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(specs)), context)
                 self.refuse_truncated_prompts()
+                self.policy.action_bound = self.bound  # this server's --action_margin; a robot: refuse
+                self.policy.config.out_of_bound_actions = "refuse"
             return services_pb2.Empty()
         except RefusedCall as refused:
             self._refuse(context, refused)
@@ -358,16 +356,17 @@ class CRPolicyServer(PolicyServer):
             self.session.leave(ticket)
 
     def _predict_action_chunk(self, observation_t: TimedObservation):
-        """LeRobot's chunk for the current session's observation, sent only if every action is
-        finite and within the checkpoint's bound; otherwise LeRobot's GetActions logs the error
-        and the robot gets no chunk."""
+        """LeRobot's chunk for the current session's observation. The policy refuses a chunk with an
+        action outside the checkpoint's bound or not finite (`ActionOutOfBound`): the call then
+        fails with the reason, gRPC logs it and the robot gets no chunk."""
         with self.state_lock:
+            timestep = observation_t.get_timestep()
             if not self.session.is_current(self.call.ticket):
-                raise UnsafeChunk(f"observation #{observation_t.get_timestep()} is of a session that ended: not served")  # fmt: skip
-            chunk = super()._predict_action_chunk(observation_t)
-            state = state_of(observation_t.get_observation(), self.lerobot_features)
-        check_chunk(chunk, self.bound, state, observation_t.get_timestep())
-        return chunk
+                raise UnsafeChunk(f"observation #{timestep} is of a session that ended: not served")
+            try:
+                return super()._predict_action_chunk(observation_t)
+            except ActionOutOfBound as refused:
+                raise UnsafeChunk(f"the chunk for observation #{timestep} is not sent: {refused}") from None
 
     def _receive(self, request_iterator, context) -> bytes:
         """The bytes of one chunked observation; refused past `max_observation_mb`, and the stream

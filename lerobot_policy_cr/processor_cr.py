@@ -133,6 +133,34 @@ class ConstantActionDimsProcessorStep(ProcessorStep):
         return features
 
 
+def statistics_refusals(stats: dict | None, source: str) -> list[str]:
+    """One line per statistic of `stats` ({key: {statistic: values}}) that is not finite, and per
+    pair whose low exceeds its high (min/max, q01/q99) or std below 0: a NaN bound refuses nothing
+    (every comparison with NaN is false), and NaN statistics normalise every value to NaN."""
+    refusals = []
+    for key, values in (stats or {}).items():
+        if not isinstance(values, dict):
+            refusals.append(f"{source}: '{key}' is not a dict of statistics")
+            continue
+        tensors = {}
+        for name, value in values.items():
+            try:
+                tensors[name] = torch.as_tensor(value, dtype=torch.float64)
+            except (TypeError, ValueError, RuntimeError):
+                refusals.append(f"{source}: '{key}' {name} is not an array of numbers")
+                continue
+            if not bool(torch.isfinite(tensors[name]).all()):
+                dims = torch.nonzero(~torch.isfinite(tensors[name].flatten())).flatten().tolist()
+                refusals.append(f"{source}: '{key}' {name} is not finite at dims {dims[:8]}")
+        for low, high in (("min", "max"), ("q01", "q99")):
+            if low in tensors and high in tensors and tensors[low].shape == tensors[high].shape:
+                if bool((tensors[low] > tensors[high]).any()):
+                    refusals.append(f"{source}: '{key}' {low} exceeds {high}")
+        if "std" in tensors and bool((tensors["std"] < 0).any()):
+            refusals.append(f"{source}: '{key}' std is negative")
+    return refusals
+
+
 def repair_degenerate_quantiles(stats: dict | None) -> dict | None:
     """Stats whose q01 == q99 on a dim that does vary (max > min) get that dim's min/max instead.
 
@@ -173,6 +201,13 @@ def make_cr_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
+    """CR's processors for `config` and a dataset's statistics, which must be finite with low <= high
+    (`statistics_refusals`): the unnormalizer's are the action bound (`action_bound.py`)."""
+    if refusals := statistics_refusals(dataset_stats, "the dataset's statistics (meta/stats.json)"):
+        raise ValueError(
+            refusals[0] + f" ({len(refusals)} such in all): recompute them "
+            "(python -m lerobot_policy_cr.check_dataset <repo_id> --root <dir> shows them all)"
+        )
     relative_step = RelativeActionsProcessorStep(
         enabled=config.use_relative_actions,
         exclude_joints=config.relative_exclude_joints,

@@ -1,5 +1,6 @@
 """What a robot client's messages may say, checked against the served checkpoint before LeRobot's
-handlers read them (policy_server.py), and the checks on what the server sends back.
+handlers read them (policy_server.py); what the server sends back is bounded by the policy itself
+(`action_bound.py`).
 
 One view of the features: LeRobot's handler reads an observation through the client's
 `lerobot_features` as they are (`build_dataset_frame`: `observation.state` by its joint names, each
@@ -15,21 +16,14 @@ key only when the key is short and printable (`field`).
 """
 
 import math
-from dataclasses import dataclass
 from numbers import Real
 
 import grpc
 import numpy as np
-import torch
-from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
+from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType
-from lerobot.processor import (
-    AbsoluteActionsProcessorStep,
-    RelativeActionsProcessorStep,
-    UnnormalizerProcessorStep,
-)
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import OBS_STATE
 from lerobot.utils.feature_utils import build_dataset_frame
 
 from .safe_pickle import describe
@@ -49,8 +43,8 @@ class RefusedCall(Exception):
 
 
 class UnsafeChunk(RuntimeError):
-    """The policy computed a chunk that is not finite or leaves the checkpoint's action bound: it is
-    not sent."""
+    """A chunk the server does not send: of a session that ended, or one the policy's action bound
+    refused (`action_bound.ActionOutOfBound`)."""
 
 
 def field(key) -> str:
@@ -220,63 +214,3 @@ def check_camera(camera: str, image, shape: tuple) -> None:
         image.dtype == np.float32 and bool(np.isfinite(image).all()) and image.min() >= 0 and image.max() <= 1
     ):
         raise RefusedCall(INVALID, f"observation[{field(camera)}] must be uint8, or float32 all finite in [0, 1]")
-
-
-# ------------------------------------------------------------------------------ actions
-@dataclass(frozen=True)
-class ActionBound:
-    """Where a served action may lie: per action dim, [low − m·(high − low), high + m·(high − low)]
-    around the checkpoint's action statistics (min/max, or q01/q99 where it has no min/max), with
-    m = `--action_margin`. Dims the postprocessor makes absolute by adding the state (`relative`)
-    are bounded as the statistics describe them: the action minus that state."""
-
-    low: torch.Tensor  # (action_dim,) float64
-    high: torch.Tensor
-    relative: torch.Tensor  # (action_dim,) bool
-
-    @classmethod
-    def of(cls, preprocessor, postprocessor, margin: float) -> "ActionBound":
-        """The bound of the checkpoint whose processors LeRobot loaded."""
-        unnormalizer = next((s for s in postprocessor.steps if isinstance(s, UnnormalizerProcessorStep)), None)
-        absolute = next((s for s in postprocessor.steps if isinstance(s, AbsoluteActionsProcessorStep)), None)
-        relative_step = next((s for s in preprocessor.steps if isinstance(s, RelativeActionsProcessorStep)), None)
-        if unnormalizer is None or absolute is None or relative_step is None:
-            raise ValueError("the checkpoint's processors are not CR's: no unnormalizer or relative/absolute-actions step")  # fmt: skip
-        stats = {k.removeprefix(f"{ACTION}."): v for k, v in unnormalizer.state_dict().items() if k.startswith(f"{ACTION}.")}  # fmt: skip
-        low_key, high_key = ("min", "max") if {"min", "max"} <= stats.keys() else ("q01", "q99")
-        if not {low_key, high_key} <= stats.keys():
-            raise ValueError(
-                "the checkpoint's postprocessor holds no action min/max or q01/q99: the server cannot "
-                "bound what it sends (save the processors with the dataset's stats)"
-            )
-        low, high = stats[low_key].double().flatten(), stats[high_key].double().flatten()
-        # The state is added back where the postprocessor adds it (LeRobot's own mask, as its
-        # AbsoluteActionsProcessorStep builds it).
-        relative = torch.tensor(relative_step._build_mask(len(low)) if absolute.enabled else [False] * len(low))  # fmt: skip
-        spread = margin * (high - low)
-        return cls(low - spread, high + spread, relative)
-
-    def check(self, actions: torch.Tensor, state: np.ndarray, timestep: int) -> None:
-        """Raise `UnsafeChunk` unless every action of the (n, action_dim) chunk is finite and
-        within the bound; `state` is the observation's float32 state. The comparison allows the
-        float32 rounding of an action (1e-6 of its size)."""
-        actions = actions.double()
-        not_finite = int((~torch.isfinite(actions)).any(dim=-1).sum())
-        if not_finite:
-            raise UnsafeChunk(f"the chunk for observation #{timestep} has {not_finite} of {len(actions)} actions not finite: not sent")  # fmt: skip
-        reference = torch.zeros(actions.shape[-1], dtype=torch.float64)
-        dims = min(len(state), len(reference))
-        reference[:dims] = torch.as_tensor(state[:dims], dtype=torch.float64)
-        measured = actions - torch.where(self.relative, reference, 0.0)
-        slack = 1e-6 * (1 + actions.abs())
-        outside = ((measured < self.low - slack) | (measured > self.high + slack)).any(dim=-1)
-        if outside.any():
-            raise UnsafeChunk(
-                f"the chunk for observation #{timestep} has {int(outside.sum())} of {len(actions)} actions "
-                "outside the checkpoint's action bound (--action_margin): not sent"
-            )
-
-
-def check_chunk(chunk: list[TimedAction], bound: ActionBound, state: np.ndarray, timestep: int) -> None:
-    """A chunk is sent only if every action in it is finite and within `bound`."""
-    bound.check(torch.stack([action.get_action() for action in chunk]), state, timestep)

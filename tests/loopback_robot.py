@@ -1,7 +1,9 @@
 """A simulated two-joint arm with one camera, as a LeRobot `Robot`, for LeRobot's own robot client
 (`RobotClient`) to drive through the policy server: each action sets the joints' positions, which
-the next observation reads back; the camera sees the positions as a brightness."""
+the next observation reads back; the camera sees the positions as a brightness. With `record_file`,
+each action it receives is appended there as a JSON line (a robot in another process: lerobot-rollout)."""
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +19,7 @@ CAMERA = (48, 64, 3)
 @dataclass(kw_only=True)
 class LoopbackArmConfig(RobotConfig):
     calibration_dir: Path | None = None
+    record_file: Path | None = None
 
 
 class LoopbackArm(Robot):
@@ -25,6 +28,7 @@ class LoopbackArm(Robot):
 
     def __init__(self, config: LoopbackArmConfig):
         super().__init__(config)
+        self.config = config
         self.positions = dict.fromkeys(JOINTS, 0.0)
         self.sent: list[dict] = []  # every action the client sent, in order
         self.connected = False
@@ -60,6 +64,9 @@ class LoopbackArm(Robot):
 
     def send_action(self, action: dict) -> dict:
         self.sent.append(dict(action))
+        if self.config.record_file is not None:
+            with open(self.config.record_file, "a") as file:
+                file.write(json.dumps({name: float(action[name]) for name in JOINTS}) + "\n")
         self.positions = {name: float(action[name]) for name in JOINTS}
         return action
 

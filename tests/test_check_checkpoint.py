@@ -12,6 +12,7 @@ import pytest
 import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.processor import PolicyProcessorPipeline
+from safetensors.torch import save_file
 from tiny import save_checkpoint, tiny_config
 
 from lerobot_policy_cr import check_checkpoint, make_cr_pre_post_processors
@@ -38,15 +39,8 @@ def edited(genuine, tmp_path, name: str, edit) -> str:
     return str(copy)
 
 
-def test_a_genuine_checkpoint_passes_and_its_steps_are_the_allowed_ones(genuine, tmp_path):
+def test_a_genuine_checkpoint_passes(genuine, tmp_path):
     assert check_checkpoint.report(genuine) == {"config.json": [], PRE: [], POST: []}
-    config = tiny_config(use_relative_actions=True, relative_exclude_joints=["gripper"])
-    stats = {k: {"q01": torch.zeros(d), "q99": torch.ones(d)} for k, d in (("observation.state", 4), ("action", 3))}  # fmt: skip
-    for pipeline in make_cr_pre_post_processors(config, stats):
-        pipeline.save_pretrained(tmp_path)
-    for name in (PRE, POST):
-        written = {step["registry_name"] for step in json.loads((tmp_path / name).read_text())["steps"]}
-        assert written == check_checkpoint.CR_STEPS[name]
     assert CRPolicy.from_pretrained(genuine).config.type == "cr"
 
 
@@ -72,12 +66,12 @@ ATTACKS = {
     "a stdlib function by class": (PRE, lambda v, m: v["steps"].insert(0, {"class": "subprocess.getoutput", "config": {"cmd": f"touch {m}"}}), "import path ('class')"),
     "a module run by importing it": (POST, lambda v, m: v["steps"].append({"class": "attacker_steps.Step"}), "import path ('class')"),
     "class beside a registry name": (PRE, lambda v, m: v["steps"][0].update({"class": "subprocess.getoutput"}), "import path ('class')"),
-    "a registered step CR does not write": (PRE, lambda v, m: v["steps"].insert(0, {"registry_name": "tokenizer_processor", "config": {}}), "not one of the steps CR writes"),
-    "a postprocessor step in the preprocessor": (PRE, lambda v, m: v["steps"].append({"registry_name": "unnormalizer_processor"}), "not one of the steps CR writes"),
-    "a field beside the step's": (POST, lambda v, m: v["steps"][0].update({"module": "os"}), "fields ['module']"),
+    "a registered step CR does not write": (PRE, lambda v, m: v["steps"].insert(0, {"registry_name": "tokenizer_processor", "config": {}}), "8 steps; CR writes 7"),
+    "a postprocessor step in the preprocessor": (PRE, lambda v, m: v["steps"].append({"registry_name": "unnormalizer_processor"}), "8 steps; CR writes 7"),
+    "a field beside the step's": (POST, lambda v, m: v["steps"][0].update({"module": "os"}), "step 0 is not CR's 'unnormalizer_processor'"),
     "a config that is not a dict": (POST, lambda v, m: v["steps"][1].update({"config": "x"}), "'config' is not a dict"),
     "a state file outside the checkpoint": (PRE, lambda v, m: v["steps"][3].update({"state_file": "../../stats.safetensors"}), "'state_file' is not a plain"),
-    "a state file that is not safetensors": (POST, lambda v, m: v["steps"][0].update({"state_file": "stats.pkl"}), "'state_file' is not a plain"),
+    "a state file that is not safetensors": (POST, lambda v, m: v["steps"][0].update({"state_file": "stats.pkl"}), "stats.pkl not found in the checkpoint"),
     "a step that is not a dict": (POST, lambda v, m: v["steps"].append("device_processor"), "step 4 is not a dict"),
     "steps that are not a list": (POST, lambda v, m: v.update({"steps": {"0": {}}}), "not a processor file"),
     "the policy writes a file": ("config.json", lambda v, m: v.update({"latent_codes_file": str(m)}), "'latent_codes_file'"),
@@ -87,7 +81,7 @@ ATTACKS = {
     "a prompt of 10^6 tokens": ("config.json", lambda v, m: v.update({"tokenizer_max_length": 10**6}), "'tokenizer_max_length' is not an int"),
     "4096 thoughts in sequence": ("config.json", lambda v, m: v.update({"num_thought_slots": 4096}), "'num_thought_slots' is not an int"),
     "images of 20000 px": ("config.json", lambda v, m: v.update({"image_resolution": [20000, 32]}), "'image_resolution' is not an int"),
-    "a size that is a float": ("config.json", lambda v, m: v.update({"max_state_dim": 32.0}), "'max_state_dim' is not an int"),
+    "a size that is a float": ("config.json", lambda v, m: v.update({"max_state_dim": 32.0}), "does not decode as CRConfig: Expected an int"),
 }  # fmt: skip
 
 
@@ -153,8 +147,8 @@ def test_a_hub_checkpoint_is_checked_as_a_directory_is(genuine, tmp_path, monkey
 def write_adapter(directory, base) -> None:
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "adapter_config.json").write_text(json.dumps({"peft_type": "LORA", "base_model_name_or_path": str(base)}))  # fmt: skip
-    for name in ("adapter_model.safetensors", "policy_buffers.safetensors"):
-        (directory / name).write_bytes(b"")
+    save_file({"layer.lora_A.weight": torch.zeros(8, 4)}, directory / "adapter_model.safetensors")  # r: LoRA's 8
+    (directory / "policy_buffers.safetensors").write_bytes(b"")
 
 
 def test_an_adapter_that_is_its_own_base_or_a_cycle_is_refused_clearly(genuine, tmp_path):
@@ -175,11 +169,11 @@ def test_an_adapter_that_is_its_own_base_or_a_cycle_is_refused_clearly(genuine, 
 def test_the_command_reports_file_by_file(genuine, tmp_path, capsys):
     assert check_checkpoint.main([str(genuine)]) == 0
     out = capsys.readouterr().out
-    assert out.count("passes: loading it runs nothing beyond CR's steps") == 3
+    assert out.count("passes: it is what CR writes") == 3
     bad = edited(genuine, tmp_path, POST, lambda v: v["steps"].append({"class": "os.system"}))
     assert check_checkpoint.main([bad]) == 1
     lines = capsys.readouterr().out.splitlines()
-    assert f"{POST}: REFUSED" in lines and f"{PRE}: passes: loading it runs nothing beyond CR's steps" in lines
+    assert f"{POST}: REFUSED" in lines and f"{PRE}: passes: it is what CR writes" in lines
     (tmp_path / "empty").mkdir()
     assert check_checkpoint.main([str(tmp_path / "empty")]) == 1
     assert "not a checkpoint" in capsys.readouterr().out

@@ -384,12 +384,11 @@ def test_crafted_messages_neither_crash_stall_nor_tamper_with_the_server(tmp_pat
 
 
 @pytest.mark.parametrize(
-    "unsafe, logged",
-    [({"nan_actions": True}, "actions not finite: not sent"),
-     ({"action_bias": 1e3}, "actions outside the checkpoint's action bound (--action_margin): not sent")],
+    "unsafe",
+    [{"nan_actions": True}, {"action_bias": 1e3}],
     ids=["nan", "past the bound"],
 )  # fmt: skip
-def test_a_chunk_that_is_not_finite_or_past_the_bound_is_never_sent(tmp_path, monkeypatch, unsafe, logged):
+def test_a_chunk_that_is_not_finite_or_past_the_bound_is_never_sent(tmp_path, monkeypatch, unsafe):
     """An action projection with a NaN bias, or one of 1e3 (the action's min/max are ±10): the
     robot gets no chunk, the log says why."""
     checkpoint = tmp_path / "checkpoint"
@@ -401,7 +400,8 @@ def test_a_chunk_that_is_not_finite_or_past_the_bound_is_never_sent(tmp_path, mo
         robot.stub.SendObservations(observation_chunks())
         replies = [robot.stub.GetActions(services_pb2.Empty()) for _ in range(3)]
         assert all(not getattr(reply, "data", b"") for reply in replies)  # no chunk reached the robot
-        assert any(f"8 of 8 {logged}" in line for line in logged_lines), logged_lines
+        refused = "is not sent: 16 of 16 actions of the chunk are not finite or lie outside the checkpoint's action bound"
+        assert any(refused in line for line in logged_lines), logged_lines
         robot.channel.close()
 
 

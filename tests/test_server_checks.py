@@ -21,10 +21,7 @@ from lerobot_policy_cr.policy_server import (
     Session,
 )
 from lerobot_policy_cr.server_checks import (
-    ActionBound,
     RefusedCall,
-    UnsafeChunk,
-    check_chunk,
     check_instructions,
     check_observation,
 )
@@ -181,109 +178,6 @@ def test_a_state_within_the_limit_as_float32_passes():
         check_observation(observation(**values(**{"elbow.pos": value})), FEATURES, SERVER)
 
 
-def chunk_of(*actions) -> list[TimedAction]:
-    return [TimedAction(timestamp=0.1 * i, timestep=i, action=torch.tensor(a)) for i, a in enumerate(actions)]
-
-
-ABSOLUTE = ActionBound(low=torch.tensor([-1.0, 0.0]).double(), high=torch.tensor([1.0, 4.0]).double(),
-                       relative=torch.tensor([False, False]))  # fmt: skip
-
-
-def test_a_chunk_is_sent_only_finite_and_within_the_bound():
-    state = np.array([100.0, -50.0], np.float32)
-    check_chunk(chunk_of([-1.0, 0.0], [1.0, 4.0], [0.0, 2.0]), ABSOLUTE, state, 0)  # the edges pass
-    check_chunk(chunk_of([1.0 + 1e-7, 4.0]), ABSOLUTE, state, 0)  # float32 rounding of an edge
-    for actions, message in (
-        ([[0.0, float("nan")], [0.0, 1.0]], "1 of 2 actions not finite"),
-        ([[0.0, float("inf")]], "1 of 1 actions not finite"),
-        ([[float("nan"), 0.0], [0.0, float("nan")], [0.0, 1.0]], "2 of 3 actions not finite"),
-        ([[float("nan"), float("nan")], [0.0, 1.0], [0.0, 1.0]], "1 of 3 actions not finite"),
-        ([[1.01, 1.0], [0.0, 1.0], [0.0, -0.01]], "2 of 3 actions outside"),
-        ([[1.01, 5.0], [0.0, 1.0]], "1 of 2 actions outside"),  # actions counted, not dims
-        ([[0.0, 9.2e18]], "1 of 1 actions outside"),
-    ):
-        with pytest.raises(UnsafeChunk, match=message):
-            check_chunk(chunk_of(*actions), ABSOLUTE, state, 0)
-
-
-def test_a_refused_chunk_names_its_observation_and_the_count():
-    with pytest.raises(UnsafeChunk) as refusal:
-        check_chunk(chunk_of([0.0, 9.0], [0.0, 1.0]), ABSOLUTE, np.zeros(2, np.float32), 42)
-    assert str(refusal.value) == (
-        "the chunk for observation #42 has 1 of 2 actions outside the checkpoint's action bound "
-        "(--action_margin): not sent"
-    )
-    with pytest.raises(UnsafeChunk) as refusal:
-        check_chunk(chunk_of([float("nan"), 0.0]), ABSOLUTE, np.zeros(2, np.float32), 7)
-    assert str(refusal.value) == "the chunk for observation #7 has 1 of 1 actions not finite: not sent"
-
-
-def test_the_bound_allows_float32_rounding_and_no_more():
-    """1e-6 of the action's size (float32 keeps 6 to 7 digits): at 1000, 1.001e-3 past the edge."""
-    bound = ActionBound(low=torch.tensor([-1000.0]).double(), high=torch.tensor([1000.0]).double(), relative=torch.tensor([False]))  # fmt: skip
-    state = np.zeros(1, np.float32)
-    check_chunk(chunk_of([1000.0 + 1.0005e-3], [-1000.0 - 1.0005e-3]), bound, state, 0)
-    for past in (1000.0 + 1.0015e-3, -1000.0 - 1.0015e-3):
-        with pytest.raises(UnsafeChunk):
-            bound.check(torch.tensor([[past]], dtype=torch.float64), state, 0)
-
-
-def test_relative_dims_are_bounded_from_the_state():
-    """A relative dim's statistics describe action - state; an absolute dim's the action."""
-    bound = ActionBound(low=torch.tensor([-1.0, -1.0]).double(), high=torch.tensor([1.0, 1.0]).double(),
-                        relative=torch.tensor([True, False]))  # fmt: skip
-    state = np.array([100.0, 100.0, 7.0], np.float32)  # longer than the action: its first dims
-    check_chunk(chunk_of([100.5, 0.5], [99.0, -1.0]), bound, state, 0)
-    with pytest.raises(UnsafeChunk, match="1 of 1 actions outside"):
-        check_chunk(chunk_of([0.5, 0.5]), bound, state, 0)  # absolute 0.5 is 99.5 from the state
-    with pytest.raises(UnsafeChunk, match="1 of 1 actions outside"):
-        check_chunk(chunk_of([100.5, 100.5]), bound, state, 0)  # the absolute dim is not shifted
-
-
-class Processors:
-    def __init__(self, *steps):
-        self.steps = list(steps)
-
-
-def test_the_bound_comes_from_the_checkpoints_action_statistics():
-    """min/max widened by the margin on each side; q01/q99 where there is no min/max; the
-    relative mask of the checkpoint's relative step (exclude_joints by name)."""
-    from lerobot.configs.types import NormalizationMode
-    from lerobot.processor import (
-        AbsoluteActionsProcessorStep,
-        RelativeActionsProcessorStep,
-        UnnormalizerProcessorStep,
-    )
-
-    action = {"action": PolicyFeature(FeatureType.ACTION, (3,))}
-    norm = {FeatureType.ACTION: NormalizationMode.QUANTILES}
-    stats = {"min": [-2.0, 0.0, 1.0], "max": [2.0, 10.0, 1.0], "q01": [-1.0, 1.0, 1.0], "q99": [1.0, 9.0, 1.0]}
-    relative = RelativeActionsProcessorStep(enabled=True, exclude_joints=["gripper"], action_names=["x", "y", "gripper"])  # fmt: skip
-    unnormalizer = UnnormalizerProcessorStep(features=action, norm_map=norm, stats={"action": stats})
-    absolute = AbsoluteActionsProcessorStep(enabled=True, relative_step=relative)
-    bound = ActionBound.of(Processors(relative), Processors(unnormalizer, absolute), margin=0.25)
-    assert torch.equal(bound.low, torch.tensor([-3.0, -2.5, 1.0], dtype=torch.float64))
-    assert torch.equal(bound.high, torch.tensor([3.0, 12.5, 1.0], dtype=torch.float64))
-    assert bound.relative.tolist() == [True, True, False]
-    quantiles = {k: v for k, v in stats.items() if k.startswith("q")}
-    unnormalizer = UnnormalizerProcessorStep(features=action, norm_map=norm, stats={"action": quantiles})
-    off = AbsoluteActionsProcessorStep(enabled=False)
-    bound = ActionBound.of(Processors(relative), Processors(unnormalizer, off), margin=0.0)
-    assert bound.low.tolist() == [-1.0, 1.0, 1.0] and bound.high.tolist() == [1.0, 9.0, 1.0]
-    assert bound.relative.tolist() == [False, False, False]  # no state added back: none taken off
-    bare = UnnormalizerProcessorStep(features=action, norm_map=norm, stats={"action": {"mean": [0.0] * 3}})
-    with pytest.raises(ValueError) as error:
-        ActionBound.of(Processors(relative), Processors(bare, off), margin=0.1)
-    assert str(error.value) == (
-        "the checkpoint's postprocessor holds no action min/max or q01/q99: the server cannot bound "
-        "what it sends (save the processors with the dataset's stats)"
-    )
-    for pre, post in (((), (bare, off)), ((relative,), (bare,)), ((relative,), (off,))):
-        with pytest.raises(ValueError) as error:
-            ActionBound.of(Processors(*pre), Processors(*post), margin=0.1)
-        assert str(error.value) == "the checkpoint's processors are not CR's: no unnormalizer or relative/absolute-actions step"  # fmt: skip
-
-
 # The exact words of each refusal: what the client is told (the field, its type and size, the
 # fix), never its value.
 INSTRUCTION_REFUSALS = {
@@ -436,20 +330,6 @@ def test_a_rename_map_that_is_not_str_to_str_is_refused():
         with pytest.raises(RefusedCall) as refusal:
             check_rename_map(bad)
         assert refusal.value.message == "rename_map must map str to str"
-
-
-def test_a_bound_from_min_and_max_alone():
-    from lerobot.configs.types import NormalizationMode
-    from lerobot.processor import (
-        AbsoluteActionsProcessorStep,
-        RelativeActionsProcessorStep,
-        UnnormalizerProcessorStep,
-    )
-
-    action = {"action": PolicyFeature(FeatureType.ACTION, (1,))}
-    unnormalizer = UnnormalizerProcessorStep(features=action, norm_map={FeatureType.ACTION: NormalizationMode.MIN_MAX}, stats={"action": {"min": [0.0], "max": [2.0]}})  # fmt: skip
-    bound = ActionBound.of(Processors(RelativeActionsProcessorStep()), Processors(unnormalizer, AbsoluteActionsProcessorStep()), 0.5)  # fmt: skip
-    assert bound.low.tolist() == [-1.0] and bound.high.tolist() == [3.0]
 
 
 class Clock:

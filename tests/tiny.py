@@ -115,6 +115,7 @@ def eval_one_episode(checkpoint, env_flags: list[str], output_dir: Path, cwd, *p
         "lerobot-eval",
         f"--policy.path={checkpoint}",
         "--policy.device=cpu",
+        "--policy.out_of_bound_actions=count",  # a simulated evaluation of a model trained a few steps
         *policy_flags,
         *env_flags,
         "--eval.n_episodes=1",

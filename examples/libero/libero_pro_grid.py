@@ -50,6 +50,7 @@ def eval_command(args, suite: str, perturbation: str, output_dir: Path) -> list[
         f"--eval.batch_size={args.batch_size}",
         f"--seed={args.seed}",
         f"--output_dir={output_dir}",
+        "--policy.out_of_bound_actions=count",  # simulated: count actions outside the bound, don't stop
         *args.eval_flags,
     ]
 

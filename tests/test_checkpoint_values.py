@@ -1,0 +1,423 @@
+"""Checkpoints and datasets whose *values* a stranger (or a corrupted file) chose, each built here from
+the files a checkpoint or dataset holds: a checkpoint passes only as what CR writes, and the
+action bound it implies holds wherever the policy acts."""
+
+import json
+import logging
+import math
+import os
+import shutil
+import sys
+import threading
+import time
+
+import pytest
+import torch
+from lerobot.processor import AbsoluteActionsProcessorStep, PolicyProcessorPipeline, UnnormalizerProcessorStep
+from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
+from safetensors.torch import load_file, save_file
+from tiny import save_checkpoint, tiny_config
+
+from lerobot_policy_cr import check_checkpoint, checkpoints, make_cr_pre_post_processors
+from lerobot_policy_cr.action_bound import ActionBound, ActionOutOfBound
+from lerobot_policy_cr.configuration_cr import CRConfig
+from lerobot_policy_cr.modeling_cr import CRPolicy
+from lerobot_policy_cr.policy_server import CRPolicyServer, CRPolicyServerConfig
+
+PRE, POST = "policy_preprocessor.json", "policy_postprocessor.json"
+POST_STATE = "policy_postprocessor_step_0_unnormalizer_processor.safetensors"
+PRE_STATE = "policy_preprocessor_step_3_normalizer_processor.safetensors"
+
+
+@pytest.fixture(scope="module")
+def genuine(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("genuine") / "checkpoint"
+    save_checkpoint(directory)
+    return directory
+
+
+def copy_of(genuine, tmp_path, name="checkpoint"):
+    copy = tmp_path / name
+    shutil.copytree(genuine, copy)
+    return copy
+
+
+def edit_json(checkpoint, name, edit) -> None:
+    value = json.loads((checkpoint / name).read_text())
+    edit(value)
+    (checkpoint / name).write_text(json.dumps(value))
+
+
+def edit_statistics(checkpoint, files=(PRE_STATE, POST_STATE), drop=(), **values) -> None:
+    """Set (or `drop`) statistics in the checkpoint's statistics files, as a corrupted dataset's would be."""
+    for name in files:
+        tensors = load_file(checkpoint / name)
+        for key, value in values.items():
+            tensors[key.replace("__", ".")] = torch.full_like(tensors[key.replace("__", ".")], value)
+        save_file({k: v for k, v in tensors.items() if k not in drop}, checkpoint / name)
+
+
+def refusals(checkpoint, **kwargs) -> list[str]:
+    return [line for lines in check_checkpoint.report(checkpoint, **kwargs).values() for line in lines]
+
+
+def refused_everywhere(checkpoint, expected: str) -> None:
+    """The checker names it, the policy refuses to load, the server refuses to start."""
+    assert any(expected in line for line in refusals(checkpoint)), refusals(checkpoint)
+    with pytest.raises(ValueError, match="Refusing to load") as error:
+        CRPolicy.from_pretrained(checkpoint)
+    assert expected in str(error.value)
+    with pytest.raises(ValueError, match="Refusing to load"):
+        CRPolicyServer(CRPolicyServerConfig(policy_path=str(checkpoint)))
+
+
+def test_what_cr_writes_passes(genuine, tmp_path):
+    assert check_checkpoint.report(genuine) == {"config.json": [], PRE: [], POST: []}
+    relative = tmp_path / "relative"
+    save_checkpoint(relative, relative=True)
+    assert refusals(relative) == []
+    policy = CRPolicy.from_pretrained(genuine)
+    assert torch.equal(policy.action_bound.low, torch.full((2,), -10.0 - 0.1 * 20, dtype=torch.float64))
+    assert torch.equal(policy.action_bound.high, torch.full((2,), 10.0 + 0.1 * 20, dtype=torch.float64))
+
+
+# ---------------------------------------------------------------- 1. non-finite statistics
+@pytest.mark.parametrize(
+    "edit, names",
+    [({"action__min": math.nan}, "'action' min is not finite"),
+     ({"action__max": math.inf}, "'action' max is not finite"),
+     ({"action__q99": math.nan, "drop": ("action.min", "action.max")}, "'action' q99 is not finite"),
+     ({"action__min": 5.0, "action__max": -5.0}, "'action' min exceeds max"),
+     ({"observation__state__q01": math.nan}, "'observation.state' q01 is not finite")],
+    ids=["min nan", "max inf", "q99 nan without min/max", "min over max", "state nan"],
+)  # fmt: skip
+def test_statistics_that_are_not_finite_or_out_of_order_are_refused(genuine, tmp_path, edit, names):
+    """NaN statistics turned the server's bound off (every comparison with NaN is false): 8 actions
+    of |a| ~ 1000 sent where the range is ±10."""
+    checkpoint = copy_of(genuine, tmp_path)
+    edit = dict(edit)
+    edit_statistics(checkpoint, drop=edit.pop("drop", ()), **edit)
+    refused_everywhere(checkpoint, f"{POST_STATE}: {names}")
+
+
+def postprocessor_of(stats: dict, mode: str = "MIN_MAX") -> PolicyProcessorPipeline:
+    """CR's postprocessor steps, built in code, for a 2-dim action with these statistics."""
+    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+
+    unnormalizer = UnnormalizerProcessorStep(
+        features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
+        norm_map={FeatureType.ACTION: NormalizationMode[mode]},
+        stats={"action": {k: torch.tensor(v) for k, v in stats.items()}},
+    )
+    return PolicyProcessorPipeline(
+        steps=[unnormalizer, AbsoluteActionsProcessorStep(enabled=False)],
+        to_transition=policy_action_to_transition, to_output=transition_to_policy_action,
+    )  # fmt: skip
+
+
+def test_the_bound_itself_refuses_statistics_that_are_not_finite_naming_the_dim():
+    """A postprocessor built in code, past every file check: the bound still will not start."""
+    for low, high, message in (([-1.0, math.nan], [1.0, 1.0], "action dim 1 has min nan and max 1.0"),
+                               ([-1.0, 2.0], [1.0, 1.0], "action dim 1 has min 2.0 and max 1.0"),
+                               ([-1.0, -1.0], [math.inf, 1.0], "action dim 0 has min -1.0 and max inf")):  # fmt: skip
+        with pytest.raises(ValueError, match="the.safetensors: " + message):
+            ActionBound.of_postprocessor(postprocessor_of({"min": low, "max": high}), 0.1, "the.safetensors")
+    with pytest.raises(ValueError, match="the.safetensors: the unnormalizer holds no action min/max or q01/q99"):
+        ActionBound.of_postprocessor(postprocessor_of({"mean": [0.0, 0.0], "std": [1.0, 1.0]}, "MEAN_STD"), 0.1, "the.safetensors")  # fmt: skip
+    with pytest.raises(ValueError, match="the.json: no unnormalizer or absolute-actions step"):
+        ActionBound.of_postprocessor(PolicyProcessorPipeline(steps=postprocessor_of({"min": [0.0, 0.0], "max": [1.0, 1.0]}).steps[:1]), 0.1, "the.json")  # fmt: skip
+
+
+def test_the_bound_is_min_max_widened_by_the_margin_else_q01_q99():
+    """min/max 0/2 and -4/4, margin 0.5: [-1, 3] and [-8, 8]; with q01/q99 alone (1/3), margin 0:
+    [1, 3]; with both, min/max."""
+    bound = ActionBound.of_postprocessor(postprocessor_of({"min": [0.0, -4.0], "max": [2.0, 4.0]}), 0.5)
+    assert (bound.low.tolist(), bound.high.tolist()) == ([-1.0, -8.0], [3.0, 8.0])
+    quantiles = ActionBound.of_postprocessor(postprocessor_of({"q01": [1.0, 1.0], "q99": [3.0, 3.0]}, "QUANTILES"), 0.0)  # fmt: skip
+    assert (quantiles.low.tolist(), quantiles.high.tolist()) == ([1.0, 1.0], [3.0, 3.0])
+    both = {"min": [0.0, 0.0], "max": [4.0, 4.0], "q01": [1.0, 1.0], "q99": [3.0, 3.0]}
+    assert ActionBound.of_postprocessor(postprocessor_of(both, "QUANTILES"), 0.0).high.tolist() == [4.0, 4.0]
+    # The policy's output y is unnormalised first: a = (y + 1) / 2 (max - min) + min.
+    chunk = torch.tensor([[[1.0, 1.0], [2.0, 2.0], [2.5, 0.0], [-2.5, 0.0], [0.0, 3.01]]])
+    # a = (2, 4), (3, 8) on the bound, (3.5, 0), (-1.5, 0), (1, 12.04)
+    assert bound.outside(chunk).tolist() == [[False, False, True, True, True]]
+
+
+# ---------------------------------------------------------------- 2. a processor step's config values
+@pytest.mark.parametrize(
+    "name, step, field, value",
+    [(PRE, 5, "max_length", 8000), (PRE, 4, "max_state_dim", 10**6), (PRE, 3, "eps", 1e9),
+     (POST, 1, "dims", [0, 1]), (PRE, 2, "enabled", True), (POST, 3, "device", "cuda")],
+    ids=["tokenizer max_length", "state dim", "normalizer eps", "constant dims", "relative", "device"],
+)  # fmt: skip
+def test_a_step_config_that_is_not_what_cr_writes_for_config_json_is_refused(genuine, tmp_path, name, step, field, value):  # fmt: skip
+    """config.json says tokenizer_max_length 32: a tokenizer step of 8000 drove the server past 3 GB."""
+    checkpoint = copy_of(genuine, tmp_path)
+    edit_json(checkpoint, name, lambda v: v["steps"][step]["config"].update({field: value}))
+    refused_everywhere(checkpoint, f"{name}: step {step}")
+    assert any(f"'config' differs from what CR writes for config.json in ['{field}']" in line for line in refusals(checkpoint))  # fmt: skip
+
+
+def test_the_rename_map_is_the_loaders_and_a_step_cr_does_not_write_is_refused(genuine, tmp_path):
+    """Every LeRobot loader replaces the rename map with its own --rename_map; nothing else differs."""
+    checkpoint = copy_of(genuine, tmp_path)
+    edit_json(checkpoint, PRE, lambda v: v["steps"][0]["config"].update({"rename_map": {"a": "b"}}))
+    assert refusals(checkpoint) == []
+    edit_json(checkpoint, POST, lambda v: v["steps"].insert(1, {"registry_name": "device_processor", "config": {}}))
+    assert any("5 steps; CR writes 4" in line for line in refusals(checkpoint))
+
+
+# ---------------------------------------------------------------- 3. the adapter's rank
+def test_an_adapter_rank_its_weights_do_not_hold_is_refused_before_peft_allocates_it(tmp_path):
+    """r = 4,000,000 where the weights hold r = 4: from_pretrained passed 3 GB in 10.7 s."""
+    pytest.importorskip("peft")
+    checkpoint = tmp_path / "lora"
+    save_checkpoint(checkpoint, adapter=True)
+    assert refusals(checkpoint) == []
+    edit_json(checkpoint, "adapter_config.json", lambda v: v.update({"r": 4_000_000}))
+    start = time.monotonic()
+    refused_everywhere(checkpoint, "'r' is 4000000; adapter_model.safetensors holds LoRA weights of rank [4]")
+    assert time.monotonic() - start < 30
+
+
+def test_the_size_check_counts_the_adapter(tmp_path):
+    """`refuse_oversized` counts what PEFT would inject, on the meta device."""
+    pytest.importorskip("peft")
+    from peft import LoraConfig
+
+    checkpoint = tmp_path / "lora"
+    save_checkpoint(checkpoint, adapter=True)
+    config = CRConfig.from_pretrained(checkpoint)
+    files = [str(tmp_path / "base" / "model.safetensors"), str(checkpoint / "adapter_model.safetensors")]
+    for rank, refused in ((4, False), (100_000, True)):
+        peft_config = LoraConfig(r=rank, target_modules=["action_in_proj"])
+        if refused:
+            with pytest.raises(ValueError, match="does not belong to these weights"):
+                checkpoints.refuse_oversized(CRPolicy, config, {}, files, peft_config)
+        else:
+            checkpoints.refuse_oversized(CRPolicy, config, {}, files, peft_config)
+
+
+# ---------------------------------------------------------------- 4. run-time fields
+@pytest.mark.parametrize(
+    "field, value",
+    [("compile_model", True), ("compile_mode", "default"), ("latent_codes_file", "/tmp/x.jsonl"),
+     ("action_margin", 100.0), ("out_of_bound_actions", "count")],
+)  # fmt: skip
+def test_how_a_run_acts_is_the_command_lines_never_the_checkpoints(genuine, tmp_path, field, value):
+    """compile_model in config.json took the server's first call from 0.1 s to 78.7 s."""
+    checkpoint = copy_of(genuine, tmp_path)
+    edit_json(checkpoint, "config.json", lambda v: v.update({field: value}))
+    refused_everywhere(checkpoint, f"config.json: {field!r} is set")
+    assert any(f"--policy.{field}=" in line for line in refusals(checkpoint))
+
+
+def test_cr_writes_the_run_time_fields_at_their_defaults(genuine, tmp_path):
+    """A run that compiled and counted writes a checkpoint that passes, and whose loader chooses."""
+    policy = CRPolicy.from_pretrained(genuine, config=CRConfig.from_pretrained(genuine))
+    policy.config.out_of_bound_actions, policy.config.action_margin = "count", 3.0
+    checkpoint = copy_of(genuine, tmp_path)
+    policy.save_pretrained(checkpoint)
+    written = json.loads((checkpoint / "config.json").read_text())
+    assert (written["out_of_bound_actions"], written["action_margin"], written["compile_model"]) == ("refuse", 0.1, False)  # fmt: skip
+    assert policy.config.out_of_bound_actions == "count"  # the running policy keeps its own
+    assert refusals(checkpoint) == []
+
+
+# ---------------------------------------------------------------- 5. train_config.json
+def run_layout(genuine, tmp_path, **train_fields):
+    """A lerobot-train run's layout around the genuine checkpoint, with LeRobot's train_config.json."""
+    run = tmp_path / "run"
+    checkpoint = run / "checkpoints" / "000002" / "pretrained_model"
+    shutil.copytree(genuine, checkpoint)
+    (run / "checkpoints" / "000002" / "training_state").mkdir()
+    (run / "checkpoints" / "000002" / "training_state" / "training_step.json").write_text('{"step": 2}')
+    policy = json.loads((checkpoint / "config.json").read_text())
+    train = {"policy": policy, "output_dir": str(run), "batch_size": 4, "num_workers": 0} | train_fields
+    (checkpoint / "train_config.json").write_text(json.dumps(train))
+    return run, checkpoint
+
+
+def test_a_resumed_train_config_is_checked_as_config_json_is(genuine, tmp_path, monkeypatch):
+    run, checkpoint = run_layout(genuine, tmp_path)
+    assert refusals(checkpoint, resuming=True) == []
+    edit_json(checkpoint, "train_config.json", lambda v: v["policy"].update({"chunk_size": 100000}))
+    assert any("train_config.json: policy: does not decode as CRConfig" in line and "'chunk_size' is not an int from 1 to 1000" in line for line in refusals(checkpoint))  # fmt: skip
+    with pytest.raises(ValueError, match="'chunk_size' is not an int from 1 to 1000"):
+        CRConfig(chunk_size=100000, n_action_steps=16)  # what lerobot-train decodes it into, CLI or file
+    edit_json(checkpoint, "train_config.json", lambda v: v["policy"].update({"chunk_size": 16, "num_inference_steps": 3}))  # fmt: skip
+    assert any("its policy is not the checkpoint's config.json (they differ in ['num_inference_steps'])" in line for line in refusals(checkpoint))  # fmt: skip
+    edit_json(checkpoint, "train_config.json", lambda v: v["policy"].update({"num_inference_steps": 10, "latent_codes_file": "/tmp/x"}))  # fmt: skip
+    assert any("'latent_codes_file' names a file the run would write" in line for line in refusals(checkpoint))
+    edit_json(checkpoint, "train_config.json", lambda v: v.update({"num_workers": 10**6}))
+    assert any("'num_workers' is not an int" in line for line in refusals(checkpoint))
+
+
+def test_a_resumed_run_writes_only_into_the_run_that_holds_it(genuine, tmp_path, monkeypatch):
+    """Its output_dir chose where new checkpoint files were written (any directory)."""
+    elsewhere = tmp_path / "elsewhere"
+    run, checkpoint = run_layout(genuine, tmp_path, output_dir=str(elsewhere))
+    assert refusals(checkpoint) == []  # evaluated, its output_dir is never used
+    assert any(f"'output_dir' is not {run}" in line for line in refusals(checkpoint, resuming=True))
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", "--resume=true", f"--config_path={checkpoint}/train_config.json"])  # fmt: skip
+    with pytest.raises(ValueError, match="'output_dir' is not"):
+        CRPolicy.from_pretrained(checkpoint)
+    state = checkpoint.parent / "training_state" / "rng_state.safetensors"
+    os.symlink(genuine / "model.safetensors", state)
+    assert any("training_state/rng_state.safetensors: not a regular file" in line for line in refusals(checkpoint, resuming=True))  # fmt: skip
+
+
+# ---------------------------------------------------------------- 6. state files are regular files inside
+def test_a_statistics_file_that_links_out_of_the_checkpoint_is_refused(genuine, tmp_path):
+    """A link to a foreign file gave a bound of ±12,000."""
+    foreign = copy_of(genuine, tmp_path, "foreign")
+    edit_statistics(foreign, action__min=-10_000.0, action__max=10_000.0)
+    checkpoint = copy_of(genuine, tmp_path)
+    (checkpoint / POST_STATE).unlink()
+    os.symlink(foreign / POST_STATE, checkpoint / POST_STATE)
+    refused_everywhere(checkpoint, f"{POST_STATE} is a symlink")
+
+
+@pytest.mark.parametrize("name", [POST_STATE, "model.safetensors", "config.json", PRE])
+def test_a_fifo_in_a_checkpoint_is_refused_without_opening_it(genuine, tmp_path, name):
+    """Opening a FIFO blocks until a writer comes: server start and lerobot-eval hung."""
+    checkpoint = copy_of(genuine, tmp_path)
+    (checkpoint / name).unlink()
+    os.mkfifo(checkpoint / name)
+    outcome = {}
+
+    def load():
+        try:
+            CRPolicy.from_pretrained(checkpoint)
+        except ValueError as error:
+            outcome["error"] = str(error)
+
+    loader = threading.Thread(target=load, daemon=True)
+    loader.start()
+    loader.join(timeout=60)
+    if loader.is_alive():  # unblock it: open the FIFO for writing
+        with open(checkpoint / name, "w"):
+            pass
+        pytest.fail(f"loading a checkpoint whose {name} is a FIFO blocked")
+    assert f"{name} is a FIFO" in outcome["error"]
+
+
+# ---------------------------------------------------------------- 7. datasets
+@pytest.fixture
+def dataset(tmp_path):
+    from examples.make_tiny_dataset import REPO_ID, make_dataset
+
+    root = tmp_path / "cr_tiny"
+    make_dataset(root, episodes=2, steps=8)
+    return REPO_ID, root
+
+
+def edit_meta(root, name, edit) -> None:
+    path = root / "meta" / name
+    value = json.loads(path.read_text())
+    edit(value)
+    path.write_text(json.dumps(value))
+
+
+@pytest.mark.parametrize(
+    "name, edit, line",
+    [("stats.json", lambda v: v["action"].update({"min": [float("nan")] * len(v["action"]["min"])}), "! meta/stats.json: 'action' min is not finite at dims [0, 1]"),
+     ("stats.json", lambda v: v["action"].update({"q01": [1e9] * len(v["action"]["q01"])}), "! meta/stats.json: 'action' q01 exceeds q99"),
+     ("stats.json", lambda v: v["observation.state"].update({"max": [1.0] * 7}), "! meta/stats.json: 'observation.state' max has 7 values"),
+     ("info.json", lambda v: v["features"]["action"].update({"shape": "two"}), "! meta/info.json: feature 'action' 'shape' is not a list of positive ints"),
+     ("info.json", lambda v: v["features"]["action"].update({"names": 3}), "! meta/info.json: feature 'action' 'names' is not a list"),
+     ("info.json", lambda v: v.update({"fps": "fast"}), "! local/cr_tiny_reach: its meta/ files cannot be read (TypeError")],
+    ids=["nan min", "q01 over q99", "stats length", "shape", "names", "fps"],
+)  # fmt: skip
+def test_check_dataset_names_each_malformed_field_in_one_line(dataset, capsys, name, edit, line):
+    from lerobot_policy_cr.check_dataset import main
+
+    repo_id, root = dataset
+    assert main([repo_id, "--root", str(root)]) == 0
+    capsys.readouterr()
+    edit_meta(root, name, edit)
+    assert main([repo_id, "--root", str(root)]) == 1
+    err = capsys.readouterr().err
+    assert any(printed.startswith(line) for printed in err.splitlines()), err
+    assert "Traceback" not in err and len(err.splitlines()) <= 3
+
+
+def test_check_dataset_says_in_one_line_when_meta_cannot_be_read(dataset, capsys):
+    from lerobot_policy_cr.check_dataset import main
+
+    repo_id, root = dataset
+    (root / "meta" / "info.json").write_text("{not json")
+    assert main([repo_id, "--root", str(root)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"! {repo_id}: its meta/ files cannot be read")
+
+
+def test_crs_processors_refuse_statistics_that_are_not_finite_naming_the_key():
+    stats = {"action": {"min": torch.tensor([0.0, math.nan, 0.0]), "max": torch.ones(3)}}
+    with pytest.raises(ValueError, match=r"the dataset's statistics \(meta/stats.json\): 'action' min is not finite at dims \[1\]"):  # fmt: skip
+        make_cr_pre_post_processors(tiny_config(), stats)
+
+
+# ---------------------------------------------------------------- the bound goes with the policy
+def test_a_loaded_policy_refuses_a_chunk_outside_its_bound_or_counts_it(tmp_path, caplog):
+    """An action projection biased by 1e3 (the range is ±10): `select_action` raises, so no caller
+    (lerobot-eval, lerobot-rollout sync or RTC, the server) gets it; with "count" it passes, counted."""
+    checkpoint = tmp_path / "biased"
+    save_checkpoint(checkpoint, action_bias=1e3)
+    batch = serving_batch(checkpoint)
+    policy = CRPolicy.from_pretrained(checkpoint)
+    with pytest.raises(ActionOutOfBound, match="16 of 16 actions of the chunk .* outside .*not returned"):
+        policy.select_action(batch)
+    assert len(policy._action_queue) == 0
+    config = CRConfig.from_pretrained(checkpoint)
+    config.out_of_bound_actions = "count"
+    policy = CRPolicy.from_pretrained(checkpoint, config=config)
+    with caplog.at_level(logging.WARNING):
+        policy.select_action(batch)
+        policy.reset()
+        policy.select_action(batch)
+    assert (policy.bound_counter.outside, policy.bound_counter.checked) == (32, 32)
+    assert "(32 of 32 actions so far)" in caplog.text
+    genuine = tmp_path / "genuine"
+    save_checkpoint(genuine)
+    policy = CRPolicy.from_pretrained(genuine)
+    policy.select_action(serving_batch(genuine))  # within its bound
+    assert (policy.bound_counter.outside, policy.bound_counter.checked) == (0, 16)  # the whole horizon H
+
+
+def test_a_policy_that_trains_drops_the_bound_of_the_checkpoint_it_came_from(tmp_path):
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint)
+    config = CRConfig.from_pretrained(checkpoint)
+    policy = CRPolicy.from_pretrained(checkpoint, config=config)
+    assert policy.action_bound is not None
+    policy.train()
+    batch = serving_batch(checkpoint) | {"action": torch.zeros(1, 16, 2), "action_is_pad": torch.zeros(1, 16, dtype=torch.bool)}  # fmt: skip
+    policy.forward(batch)
+    assert policy.action_bound is None
+
+
+def serving_batch(checkpoint) -> dict:
+    """One robot observation through the checkpoint's own preprocessor, as every acting path runs it."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    config = CRConfig.from_pretrained(checkpoint)
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(checkpoint))
+    frame = {
+        "observation.images.front": torch.rand(3, 48, 64),
+        "observation.state": torch.tensor([0.1, -0.3]),
+        "task": "reach",
+    }
+    return preprocessor(frame)
+
+
+def test_the_bound_measures_a_relative_action_as_its_statistics_do(tmp_path):
+    """Relative actions are bounded before the postprocessor adds the state back. With q01/q99 =
+    -1/1 (QUANTILES: a = (y + 1) / 2 (q99 - q01) + q01 = y) and min/max = -10/10, margin 0.1:
+    the bound is [-12, 12] on the policy's output itself, with float32 rounding allowed."""
+    checkpoint = tmp_path / "relative"
+    save_checkpoint(checkpoint, relative=True)
+    bound = ActionBound.of_checkpoint(checkpoint, 0.1)
+    assert not any(isinstance(step, AbsoluteActionsProcessorStep) for step in bound.to_statistics_space.steps)
+    chunk = torch.tensor([[[12.0, -12.0], [12.0 + 1e-5, 0.0], [12.1, 0.0], [0.0, math.nan], [0.0, -math.inf]]])
+    assert bound.outside(chunk).tolist() == [[False, False, True, True, True]]
