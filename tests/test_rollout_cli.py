@@ -13,6 +13,7 @@ from tiny import save_checkpoint
 
 TESTS = Path(__file__).parent
 PLUGIN = "lerobot_robot_cr_loopback"
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +32,7 @@ def plugin_path(tmp_path_factory) -> Path:
 
 def rollout(checkpoint, inference: str, plugin_path, tmp_path) -> tuple[int, str, list[dict]]:
     """lerobot-rollout for 3 s at 10 fps: its exit status, its log and the actions the robot got."""
-    sent = tmp_path / f"sent_{inference}.jsonl"
+    sent = tmp_path / f"sent_{checkpoint.name}_{inference}.jsonl"
     command = [
         str(Path(sys.executable).with_name("lerobot-rollout")),
         "--robot.type=cr_loopback_arm",
@@ -42,6 +43,7 @@ def rollout(checkpoint, inference: str, plugin_path, tmp_path) -> tuple[int, str
         "--fps=10",
         "--duration=3",
         "--task=reach",
+        "--return_to_initial_position=false",  # the robot then gets the policy's actions only
     ]
     env = {"PYTHONPATH": str(plugin_path), "PATH": "/usr/bin:/bin", "HF_HUB_OFFLINE": "1"}
     done = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=180)
