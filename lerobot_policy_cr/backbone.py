@@ -37,6 +37,11 @@ SMALL_VARIANTS = {
 GEMMA_VARIANTS = ("gemma_2b", "gemma_300m", *SMALL_VARIANTS)
 
 
+def vision_config(paligemma_variant: str) -> dict:
+    """The vision tower's SigLIP fields for a VLM variant."""
+    return SMALL_VARIANTS[paligemma_variant][1] if paligemma_variant in SMALL_VARIANTS else _SO400M
+
+
 def gemma_config(variant: str) -> GemmaConfig:
     return SMALL_VARIANTS[variant][0] if variant in SMALL_VARIANTS else get_gemma_config(variant)
 
@@ -64,7 +69,7 @@ class CRPaliGemmaWithExpert(PaliGemmaWithExpertModel):
                 f"{action_expert_variant!r} differ in {shared}: π0.5's joint attention needs them equal "
                 "(use gemma_tiny for both, or the π0.5 sizes gemma_2b + gemma_300m)"
             )
-        vision = SMALL_VARIANTS[paligemma_variant][1] if paligemma_variant in SMALL_VARIANTS else _SO400M
+        vision = vision_config(paligemma_variant)
         if image_size % vision["patch_size"]:
             raise ValueError(
                 f"policy.image_resolution={image_size} is not a multiple of the vision patch size "

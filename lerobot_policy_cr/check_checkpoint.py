@@ -1,6 +1,6 @@
 """Whether a checkpoint is what CR writes, every value checked, before anything loads it.
 
-    python -m lerobot_policy_cr.check_checkpoint <checkpoint dir or Hub repo id> [--resume]
+    python -m lerobot_policy_cr.check_checkpoint <checkpoint dir or Hub repo id> [--resume] [--tokenizer_name=<trusted>]
 
 LeRobot's processor loader (`DataProcessorPipeline.from_pretrained`, which `lerobot-eval`,
 `lerobot-train`, `lerobot-rollout` and LeRobot's policy server call through
@@ -16,13 +16,16 @@ One rule: a checkpoint passes when it is what CR writes.
 - Every file read from it is a regular file inside it (`checkpoints.checkpoint_file`: no link,
   FIFO or device); JSON and statistics files are at most `MAX_FILE_BYTES`.
 - config.json decodes as `CRConfig` (as `PI05Config` for a π0.5 base of a warm start), so every
-  field is within its limits (`configuration_cr.cost_refusals`), and its run-time fields
+  field is within its limits and one call's lengths within `CALL_LIMITS`
+  (`configuration_cr.cost_refusals`), and its run-time fields
   (`configuration_cr.RUN_TIME_FIELDS`, how a run acts) are at their defaults: the command line's.
 - Each processor file is, step for step and value for value, what CR's processor factory writes
   for that config.json and the checkpoint's own statistics (π0.5's factory for a π0.5 base, whose
   config.json says "pi05"), but for the rename map, which
   every LeRobot loader replaces with its own `--rename_map`. Its statistics files hold the same
   keys and shapes, finite, low <= high (`processor_cr.statistics_refusals`).
+- Its tokenizer is PaliGemma's or the packaged one, unless the command line names it
+  (`tokenizer_refusals`): a tokenizer's files are outside the checkpoint and run on every call.
 - An adapter (adapter_config.json) names a base other than the checkpoint, no regular expression
   but CR's default targets, and the LoRA rank its weights hold.
 - train_config.json's policy is config.json's (its run-time fields are the run's own command line,
@@ -46,7 +49,8 @@ from safetensors.torch import load_file
 
 from .adapters import ADAPTER_CONFIG_FILE, ADAPTER_WEIGHTS_FILE, default_targets
 from .checkpoints import checkpoint_file
-from .configuration_cr import RUN_TIME_FIELDS, CRConfig, cost_refusals
+from .configuration_cr import PALIGEMMA_TOKENIZER, RUN_TIME_FIELDS, CRConfig, cost_refusals
+from .tiny_tokenizer import PACKAGED_TOKENIZER
 
 CONFIG_FILE = "config.json"
 TRAIN_CONFIG_FILE = "train_config.json"
@@ -165,6 +169,8 @@ def statistics_shape_refusals(tensors: dict[str, torch.Tensor], config, name: st
         feature, _, statistic = key.rpartition(".")
         if statistic not in STATISTICS:
             refusals.append(f"{name}: {key[:80]!r} is not a statistic LeRobot computes ({', '.join(STATISTICS)})")
+        elif tensor.dtype != torch.float32:
+            refusals.append(f"{name}: {key!r} is {tensor.dtype}; LeRobot writes statistics as float32")
         elif feature in features and statistic != "count":
             shape = tuple(features[feature].shape)
             wanted = (shape[0], 1, 1) if len(shape) == 3 else shape
@@ -361,9 +367,12 @@ def train_config_refusals(value, config_value, checkpoint_dir: str, resuming: bo
 
 
 # ------------------------------------------------------------------------------ the checkpoint
-def report(name_or_path, hub_kwargs: dict | None = None, resuming: bool = False) -> dict[str, list[str]]:
+def report(
+    name_or_path, hub_kwargs: dict | None = None, resuming: bool = False, tokenizer: str | None = None
+) -> dict[str, list[str]]:
     """{file: refusals} for each file of the checkpoint that says what it is or how it loads; an
-    empty list is a file that passed. Files it does not have are not listed."""
+    empty list is a file that passed. Files it does not have are not listed. `tokenizer`: the
+    tokenizer the command line names (`tokenizer_refusals`)."""
     hub_kwargs = hub_kwargs or {}
     name_or_path = str(name_or_path)
     names = [CONFIG_FILE, *PROCESSOR_FILES, ADAPTER_CONFIG_FILE]
@@ -383,6 +392,7 @@ def report(name_or_path, hub_kwargs: dict | None = None, resuming: bool = False)
     config = None
     if CONFIG_FILE in values and not results[CONFIG_FILE]:
         config, results[CONFIG_FILE] = decode_config(values[CONFIG_FILE])
+        results[CONFIG_FILE] += tokenizer_refusals(config, tokenizer) if config is not None else []
     processors = {name: values[name] for name in PROCESSOR_FILES if name in values and not results[name]}
     if config is not None and not results[CONFIG_FILE]:
         results |= processor_report(name_or_path, hub_kwargs, config, processors)
@@ -393,6 +403,20 @@ def report(name_or_path, hub_kwargs: dict | None = None, resuming: bool = False)
     return results
 
 
+def tokenizer_refusals(config, trusted: str | None) -> list[str]:
+    """config.json's tokenizer is PaliGemma's, the packaged one, or the one the command line names:
+    a tokenizer's files lie outside the checkpoint and run on every call (its pre-tokenizer's
+    regular expressions, its vocabulary), so a checkpoint may not choose them."""
+    name = getattr(config, "tokenizer_name", None)  # π0.5's config has none: PaliGemma's
+    if name in (None, PALIGEMMA_TOKENIZER, PACKAGED_TOKENIZER, trusted):
+        return []
+    return [
+        f"{CONFIG_FILE}: 'tokenizer_name' {str(name)[:100]!r} is neither PaliGemma's nor the packaged tokenizer: "
+        f"its files would run on every call unchecked; to trust it, pass --policy.tokenizer_name=<the same> "
+        "(python -m lerobot_policy_cr.check_checkpoint: --tokenizer_name=<the same>)"
+    ]
+
+
 def checkpoint_type(name_or_path, hub_kwargs: dict | None = None) -> str | None:
     """config.json's policy type (a checkpoint `report` passed)."""
     path = checkpoint_file(str(name_or_path), CONFIG_FILE, hub_kwargs or {}, required=False)
@@ -400,9 +424,11 @@ def checkpoint_type(name_or_path, hub_kwargs: dict | None = None) -> str | None:
     return value.get("type") if isinstance(value, dict) else None
 
 
-def refuse_unsafe(name_or_path, hub_kwargs: dict | None = None, resuming: bool = False) -> None:
+def refuse_unsafe(
+    name_or_path, hub_kwargs: dict | None = None, resuming: bool = False, tokenizer: str | None = None
+) -> None:
     """Raise ValueError, naming each file and field, unless the checkpoint passes `report`."""
-    if refusals := [line for lines in report(name_or_path, hub_kwargs, resuming).values() for line in lines]:
+    if refusals := [line for lines in report(name_or_path, hub_kwargs, resuming, tokenizer).values() for line in lines]:  # fmt: skip
         raise ValueError(
             f"Refusing to load {name_or_path}: it is not what CR writes "
             f"(python -m lerobot_policy_cr.check_checkpoint {name_or_path}):\n  " + "\n  ".join(refusals)
@@ -413,11 +439,12 @@ def main(argv: list[str] | None = None) -> int:
     """Print each file's verdict; exit status 1 when any file is refused."""
     args = sys.argv[1:] if argv is None else list(argv)
     resuming = "--resume" in args
-    args = [a for a in args if a != "--resume"]
-    if len(args) != 1:
+    tokenizers = [a.removeprefix("--tokenizer_name=") for a in args if a.startswith("--tokenizer_name=")]
+    args = [a for a in args if a != "--resume" and not a.startswith("--tokenizer_name=")]
+    if len(args) != 1 or len(tokenizers) > 1:
         print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
         return 2
-    results = report(args[0], resuming=resuming)
+    results = report(args[0], resuming=resuming, tokenizer=tokenizers[0] if tokenizers else None)
     if not results:
         print(f"{args[0]} holds no {CONFIG_FILE}, processor file or {ADAPTER_CONFIG_FILE}: not a checkpoint")
         return 1

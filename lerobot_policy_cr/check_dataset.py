@@ -33,7 +33,8 @@ def _names(feature: dict) -> list[str]:
 def meta_refusals(meta: LeRobotDatasetMetadata) -> list[str]:
     """One line per malformed field of the dataset's meta/ files that CR reads: the features (each a
     dict with a dtype and a shape of positive ints, names a list or a dict of lists), fps, the
-    statistics (finite, low <= high, a state's and an action's of the feature's length)."""
+    statistics (finite, low <= high, a state's and an action's of the feature's length); a state
+    and an action feature, each camera of shape [height, width, channels]."""
     refusals = []
     features = meta.features
     if not isinstance(features, dict):
@@ -47,6 +48,11 @@ def meta_refusals(meta: LeRobotDatasetMetadata) -> list[str]:
             refusals.append(f"meta/info.json: feature {key!r} 'shape' is not a list of positive ints")
         elif not (names is None or isinstance(names, list) or isinstance(names, dict) and all(isinstance(g, list) for g in names.values())):  # fmt: skip
             refusals.append(f"meta/info.json: feature {key!r} 'names' is not a list or a dict of lists")
+        elif feature["dtype"] in ("image", "video") and len(shape) != 3:
+            refusals.append(f"meta/info.json: camera {key!r} 'shape' is not [height, width, channels]")
+    for key in (OBS_STATE, ACTION):
+        if key not in features:
+            refusals.append(f"meta/info.json: no {key!r} feature: CR needs one")
     if not (isinstance(meta.fps, int | float) and not isinstance(meta.fps, bool) and meta.fps > 0):
         refusals.append("meta/info.json: 'fps' is not a positive number")
     stats = meta.stats or {}
@@ -125,7 +131,7 @@ def describe(meta: LeRobotDatasetMetadata, config: CRConfig) -> list[str]:
             degenerate = [
                 i for i, (q01, q99, lo, hi) in enumerate(zip(values["q01"], values["q99"], values["min"], values["max"], strict=True))
                 if q99 - q01 <= 1e-6 < hi - lo
-            ]  # fmt: skip
+            ] if {"min", "max"} <= values.keys() else []  # fmt: skip
             if degenerate:
                 lines.append(f"  dims {degenerate} have q01 == q99 but vary: CR normalises them with min/max")
     span = config.chunk_size * config.action_stride / meta.fps

@@ -8,9 +8,10 @@ from dataclasses import dataclass
 
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.configs.types import FeatureType
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from .backbone import GEMMA_VARIANTS, SMALL_VARIANTS, TINY_VOCAB_SIZE
+from .backbone import GEMMA_VARIANTS, SMALL_VARIANTS, TINY_VOCAB_SIZE, vision_config
 from .tiny_tokenizer import PACKAGED_TOKENIZER
 
 PALIGEMMA_VOCAB_SIZE = 257152
@@ -31,14 +32,48 @@ RUN_TIME_FIELDS = ("compile_model", "compile_mode", "latent_codes_file", "action
 OUT_OF_BOUND_CHOICES = ("refuse", "count")
 
 
+# One call's sequence lengths, which its time and memory follow whatever the weights (the fields
+# above are bounded one by one; these bound them together): the prefix's tokens (each camera's
+# image patches, the padded prompt) and the tokens the expert denoises (steps x chunk). About 4x
+# π0.5's at full size: 3 cameras x 256 patches + 200 prompt tokens = 968; 10 steps x 50 = 500.
+CALL_LIMITS = {"prefix_tokens": 4096, "denoised_tokens": 2000}
+CALL_LENGTHS = {
+    "prefix_tokens": "prefix tokens (cameras x image patches + tokenizer_max_length)",
+    "denoised_tokens": "denoised tokens (num_inference_steps x chunk_size)",
+}
+MAX_EMPTY_CAMERAS = 16
+
+
+def call_lengths(config) -> dict[str, int]:
+    """{"prefix_tokens", "denoised_tokens"} of one call of a (CR or π0.5) config whose fields are
+    within their limits; the cameras are its visual input features and its `empty_cameras`."""
+    cameras = {key for key, feature in config.input_features.items() if feature.type is FeatureType.VISUAL}
+    cameras |= {f"{OBS_IMAGES}.empty_camera_{i}" for i in range(config.empty_cameras)}  # validate_features' names
+    height, width = config.image_resolution
+    patch = vision_config(config.paligemma_variant)["patch_size"]
+    patches = -(-height // patch) * -(-width // patch)
+    return {
+        "prefix_tokens": len(cameras) * patches + config.tokenizer_max_length,
+        "denoised_tokens": config.num_inference_steps * config.chunk_size,
+    }
+
+
 def cost_refusals(config) -> list[str]:
-    """Each field of `COST_LIMITS` that is not an int (or a list of ints) from 1 to its limit."""
+    """Each field of `COST_LIMITS` that is not an int (or a list of ints) from 1 to its limit, an
+    `empty_cameras` outside 0..MAX_EMPTY_CAMERAS, and then each of `CALL_LIMITS` exceeded."""
     refusals = []
     for name, limit in COST_LIMITS.items():
         values = getattr(config, name, None)
         values = list(values) if isinstance(values, list | tuple) else [values]
         if any(type(v) is not int or not 1 <= v <= limit for v in values if v is not None):
             refusals.append(f"{name!r} is not an int from 1 to {limit}, the most a CR call may cost")
+    if type(config.empty_cameras) is not int or not 0 <= config.empty_cameras <= MAX_EMPTY_CAMERAS:
+        refusals.append(f"'empty_cameras' is not an int from 0 to {MAX_EMPTY_CAMERAS}")
+    if refusals or len(config.image_resolution) != 2:
+        return refusals or ["'image_resolution' is not (height, width)"]
+    for name, length in call_lengths(config).items():
+        if length > CALL_LIMITS[name]:
+            refusals.append(f"one call has {length} {CALL_LENGTHS[name]}: at most {CALL_LIMITS[name]}, about 4x π0.5's")  # fmt: skip
     return refusals
 
 
@@ -138,8 +173,6 @@ class CRConfig(PI05Config):
 
     def __post_init__(self):
         PreTrainedConfig.__post_init__(self)  # PI05Config's own check rejects the tiny variant.
-        if refusals := cost_refusals(self):
-            raise ValueError("policy: " + "; ".join(refusals))
         if not (type(self.action_margin) in (int, float) and 0 <= self.action_margin <= 100):
             raise ValueError(f"policy.action_margin={self.action_margin!r} must be a number from 0 to 100 (a fraction of the action range)")  # fmt: skip
         if self.out_of_bound_actions not in OUT_OF_BOUND_CHOICES:
@@ -192,6 +225,8 @@ class CRConfig(PI05Config):
                 "it needs policy.use_thoughts=true and a thought curriculum that starts at step 0 "
                 f"(policy.thought_curriculum_steps=[0,{end}]), or set policy.expert_reads_prefix=true"
             )
+        if refusals := cost_refusals(self):
+            raise ValueError("policy: " + "; ".join(refusals))
         small = self.paligemma_variant in SMALL_VARIANTS
         if self.tokenizer_name is None:
             self.tokenizer_name = PACKAGED_TOKENIZER if small else PALIGEMMA_TOKENIZER

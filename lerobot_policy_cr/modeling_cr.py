@@ -682,20 +682,28 @@ class CRPolicy(PI05Policy):
     ) -> "CRPolicy":
         """Load a CR checkpoint, or warm-start from a π0.5 checkpoint (`lerobot/pi05_base` or a
         dir), strictly (`checkpoints.load_policy`). The teacher is read from teacher.safetensors
-        when the policy trains (resume), else it starts as the loaded student. A checkpoint whose
-        files name code to import, a file to write or itself as its base is refused before any
-        of it loads (`check_checkpoint.py`): lerobot-eval and lerobot-train make the policy before
-        they load its processors."""
+        when the policy trains (resume), else it starts as the loaded student. A checkpoint that
+        is not what CR writes is refused before any of it loads (`check_checkpoint.py`; the
+        command line's --resume and --policy.tokenizer_name are read for it): lerobot-eval,
+        lerobot-rollout and lerobot-train make the policy before they load its processors. A CR
+        checkpoint's policy holds the action bound of its postprocessor's statistics."""
         hub_kwargs = {k: kwargs.pop(k) for k in HUB_KWARGS if k in kwargs}
         for unused in ("strict", "proxies", "resume_download"):
             kwargs.pop(unused, None)
-        refuse_unsafe(pretrained_name_or_path, hub_kwargs, resuming=parser.parse_arg("resume") == "true")
+        resuming, tokenizer = parser.parse_arg("resume") == "true", parser.parse_arg("policy.tokenizer_name")
+        refuse_unsafe(pretrained_name_or_path, hub_kwargs, resuming, tokenizer)
         if config is None:
             config = CRConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
         policy = load_policy(cls, pretrained_name_or_path, config, hub_kwargs, kwargs)
-        has_processors = checkpoint_file(pretrained_name_or_path, POSTPROCESSOR_FILE, hub_kwargs, required=False)
-        if has_processors and checkpoint_type(pretrained_name_or_path, hub_kwargs) == "cr":  # π0.5's: a base
-            policy.action_bound = ActionBound.of_checkpoint(pretrained_name_or_path, config.action_margin, hub_kwargs)
+        if checkpoint_type(pretrained_name_or_path, hub_kwargs) == "cr":  # π0.5's: a base to train from
+            if checkpoint_file(pretrained_name_or_path, POSTPROCESSOR_FILE, hub_kwargs, required=False):
+                policy.action_bound = ActionBound.of_checkpoint(pretrained_name_or_path, config.action_margin, hub_kwargs)  # fmt: skip
+            else:
+                logging.warning(
+                    "CR: %s has no %s, so no action statistics: the policy acts without a bound (its actions "
+                    "are normalised; LeRobot's tools, which need the file, stop at it)",
+                    pretrained_name_or_path, POSTPROCESSOR_FILE,
+                )  # fmt: skip
         policy.to(config.device)
         policy.eval()
         return policy

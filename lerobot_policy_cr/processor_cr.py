@@ -136,7 +136,8 @@ class ConstantActionDimsProcessorStep(ProcessorStep):
 def statistics_refusals(stats: dict | None, source: str) -> list[str]:
     """One line per statistic of `stats` ({key: {statistic: values}}) that is not finite, and per
     pair whose low exceeds its high (min/max, q01/q99) or std below 0: a NaN bound refuses nothing
-    (every comparison with NaN is false), and NaN statistics normalise every value to NaN."""
+    (every comparison with NaN is false), and NaN statistics normalise every value to NaN. Values
+    are read as the float32 LeRobot normalises with (1e39 is inf there)."""
     refusals = []
     for key, values in (stats or {}).items():
         if not isinstance(values, dict):
@@ -145,13 +146,13 @@ def statistics_refusals(stats: dict | None, source: str) -> list[str]:
         tensors = {}
         for name, value in values.items():
             try:
-                tensors[name] = torch.as_tensor(value, dtype=torch.float64)
+                tensors[name] = torch.as_tensor(value, dtype=torch.float32)
             except (TypeError, ValueError, RuntimeError):
                 refusals.append(f"{source}: '{key}' {name} is not an array of numbers")
                 continue
             if not bool(torch.isfinite(tensors[name]).all()):
                 dims = torch.nonzero(~torch.isfinite(tensors[name].flatten())).flatten().tolist()
-                refusals.append(f"{source}: '{key}' {name} is not finite at dims {dims[:8]}")
+                refusals.append(f"{source}: '{key}' {name} is not finite (as float32) at dims {dims[:8]}")
         for low, high in (("min", "max"), ("q01", "q99")):
             if low in tensors and high in tensors and tensors[low].shape == tensors[high].shape:
                 if bool((tensors[low] > tensors[high]).any()):

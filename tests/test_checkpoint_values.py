@@ -321,13 +321,16 @@ def edit_meta(root, name, edit) -> None:
 
 @pytest.mark.parametrize(
     "name, edit, line",
-    [("stats.json", lambda v: v["action"].update({"min": [float("nan")] * len(v["action"]["min"])}), "! meta/stats.json: 'action' min is not finite at dims [0, 1]"),
+    [("stats.json", lambda v: v["action"].update({"min": [float("nan")] * len(v["action"]["min"])}), "! meta/stats.json: 'action' min is not finite (as float32) at dims [0, 1]"),
      ("stats.json", lambda v: v["action"].update({"q01": [1e9] * len(v["action"]["q01"])}), "! meta/stats.json: 'action' q01 exceeds q99"),
      ("stats.json", lambda v: v["observation.state"].update({"max": [1.0] * 7}), "! meta/stats.json: 'observation.state' max has 7 values"),
      ("info.json", lambda v: v["features"]["action"].update({"shape": "two"}), "! meta/info.json: feature 'action' 'shape' is not a list of positive ints"),
      ("info.json", lambda v: v["features"]["action"].update({"names": 3}), "! meta/info.json: feature 'action' 'names' is not a list"),
-     ("info.json", lambda v: v.update({"fps": "fast"}), "! local/cr_tiny_reach: its meta/ files cannot be read (TypeError")],
-    ids=["nan min", "q01 over q99", "stats length", "shape", "names", "fps"],
+     ("info.json", lambda v: v.update({"fps": "fast"}), "! local/cr_tiny_reach: its meta/ files cannot be read (TypeError"),
+     ("stats.json", lambda v: v["action"].update({"max": [1e39] * len(v["action"]["max"])}), "! meta/stats.json: 'action' max is not finite (as float32)"),
+     ("info.json", lambda v: v["features"]["observation.images.top"].update({"shape": [32]}), "! meta/info.json: camera 'observation.images.top' 'shape' is not [height, width, channels]"),
+     ("info.json", lambda v: v["features"].pop("action"), "! meta/info.json: no 'action' feature: CR needs one")],
+    ids=["nan min", "q01 over q99", "stats length", "shape", "names", "fps", "past float32", "camera shape", "no action"],
 )  # fmt: skip
 def test_check_dataset_names_each_malformed_field_in_one_line(dataset, capsys, name, edit, line):
     from lerobot_policy_cr.check_dataset import main
@@ -354,7 +357,7 @@ def test_check_dataset_says_in_one_line_when_meta_cannot_be_read(dataset, capsys
 
 def test_crs_processors_refuse_statistics_that_are_not_finite_naming_the_key():
     stats = {"action": {"min": torch.tensor([0.0, math.nan, 0.0]), "max": torch.ones(3)}}
-    with pytest.raises(ValueError, match=r"the dataset's statistics \(meta/stats.json\): 'action' min is not finite at dims \[1\]"):  # fmt: skip
+    with pytest.raises(ValueError, match=r"the dataset's statistics \(meta/stats.json\): 'action' min is not finite \(as float32\) at dims \[1\]"):  # fmt: skip
         make_cr_pre_post_processors(tiny_config(), stats)
 
 
@@ -421,3 +424,66 @@ def test_the_bound_measures_a_relative_action_as_its_statistics_do(tmp_path):
     assert not any(isinstance(step, AbsoluteActionsProcessorStep) for step in bound.to_statistics_space.steps)
     chunk = torch.tensor([[[12.0, -12.0], [12.0 + 1e-5, 0.0], [12.1, 0.0], [0.0, math.nan], [0.0, -math.inf]]])
     assert bound.outside(chunk).tolist() == [[False, False, True, True, True]]
+
+
+# ---------------------------------------------------------------- 8. what an independent attacker found
+@pytest.mark.parametrize(
+    "fields, refusal",
+    [({"empty_cameras": 2500}, "'empty_cameras' is not an int from 0 to 16"),
+     ({"image_resolution": [448, 448], "empty_cameras": 4, "tokenizer_max_length": 2048},
+      "one call has 5968 prefix tokens (cameras x image patches + tokenizer_max_length): at most 4096"),
+     ({"chunk_size": 1000, "n_action_steps": 1000, "action_chunk_len": 1000, "num_inference_steps": 100},
+      "one call has 100000 denoised tokens (num_inference_steps x chunk_size): at most 2000")],
+    ids=["2500 empty cameras (3.2 GB)", "prefix", "100 steps x 1000 actions (104 s)"],
+)  # fmt: skip
+def test_one_calls_lengths_are_bounded_together(genuine, tmp_path, fields, refusal):
+    """Each field within its own limit, their product not: 2500 empty cameras took 3.2 GB at the
+    first call, and 100 denoising steps of a 1000-action chunk over a 3072-token prefix 104 s of
+    CPU, from a 2 MB checkpoint. Tiny patches are 16 px: 448 px is 28 x 28 = 784 per camera (the
+    front camera and 4 empty ones) + 2048."""
+    checkpoint = copy_of(genuine, tmp_path)
+    edit_json(checkpoint, "config.json", lambda v: v.update(fields))
+    refused_everywhere(checkpoint, refusal)
+
+
+def test_a_tokenizer_outside_the_checkpoint_is_the_command_lines(genuine, tmp_path, monkeypatch):
+    """A tokenizer whose pre-tokenizer regexes backtrack ran 67 s of CPU on every call; a checkpoint
+    may name PaliGemma's or the packaged tokenizer only, any other the command line trusts."""
+    from lerobot_policy_cr.tiny_tokenizer import load_tokenizer
+
+    tokenizer = tmp_path / "tokenizer"
+    load_tokenizer("lerobot_policy_cr:tiny_tokenizer").save_pretrained(tokenizer)
+    checkpoint = copy_of(genuine, tmp_path)
+    edit_json(checkpoint, "config.json", lambda v: v.update({"tokenizer_name": str(tokenizer)}))
+    edit_json(checkpoint, PRE, lambda v: v["steps"][5]["config"].update({"tokenizer_name": str(tokenizer)}))
+    refused_everywhere(checkpoint, f"'tokenizer_name' {str(tokenizer)!r} is neither PaliGemma's nor the packaged tokenizer")
+    assert refusals(checkpoint, tokenizer=str(tokenizer)) == []
+    assert check_checkpoint.main([str(checkpoint), f"--tokenizer_name={tokenizer}"]) == 0
+    monkeypatch.setattr(sys, "argv", ["lerobot-eval", f"--policy.path={checkpoint}", f"--policy.tokenizer_name={tokenizer}"])  # fmt: skip
+    assert CRPolicy.from_pretrained(checkpoint).action_bound is not None
+
+
+def test_statistics_are_checked_as_the_float32_lerobot_normalises_with(genuine, tmp_path):
+    """float64 statistics of 1e39 are finite, and inf once LeRobot loads them as float32: the state
+    normalised to -1 whatever it was. CR writes float32."""
+    checkpoint = copy_of(genuine, tmp_path)
+    path = checkpoint / PRE_STATE
+    save_file({k: v.double() for k, v in load_file(path).items()}, path)
+    refused_everywhere(checkpoint, f"{PRE_STATE}: 'action.max' is torch.float64; LeRobot writes statistics as float32")
+    stats = {"action": {"min": [-1.0, -1.0], "max": [1e39, 1.0]}, "observation.state": {"min": [0.0, 0.0], "max": [1.0, 1.0]}}  # fmt: skip
+    with pytest.raises(ValueError, match=r"'action' max is not finite \(as float32\) at dims \[0\]"):
+        make_cr_pre_post_processors(tiny_config(), stats)
+
+
+def test_a_checkpoint_without_a_postprocessor_says_it_has_no_bound(tmp_path, caplog):
+    """Without policy_postprocessor.json there are no action statistics to bound with: the policy
+    says so (LeRobot's tools, which load the file, stop without it; the server refuses to start)."""
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint)
+    (checkpoint / POST).unlink()
+    (checkpoint / POST_STATE).unlink()
+    with caplog.at_level(logging.WARNING):
+        policy = CRPolicy.from_pretrained(checkpoint)
+    assert policy.action_bound is None and "acts without a bound" in caplog.text
+    with pytest.raises(Exception, match=POST):
+        CRPolicyServer(CRPolicyServerConfig(policy_path=str(checkpoint)))
