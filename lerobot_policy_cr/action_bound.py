@@ -77,10 +77,9 @@ class ActionBound:
     @classmethod
     def of_checkpoint(cls, name_or_path, margin: float, hub_kwargs: dict | None = None) -> "ActionBound":
         """The bound of a checkpoint whose files passed `check_checkpoint` (its postprocessor
-        loaded as LeRobot loads it)."""
-        hub_kwargs = {k: v for k, v in (hub_kwargs or {}).items() if k in ("revision", "cache_dir", "token", "local_files_only")}  # fmt: skip
+        loaded as LeRobot loads it; `hub_kwargs` as `checkpoints.HUB_KWARGS`)."""
         postprocessor = PolicyProcessorPipeline.from_pretrained(
-            str(name_or_path), config_filename=POSTPROCESSOR_FILE, **hub_kwargs
+            str(name_or_path), config_filename=POSTPROCESSOR_FILE, **(hub_kwargs or {})
         )
         return cls.of_postprocessor(postprocessor, margin, f"{name_or_path}/{POSTPROCESSOR_FILE}")
 

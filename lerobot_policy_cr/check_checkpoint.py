@@ -35,6 +35,7 @@ Safetensors files hold tensors only; a config that would build a network (adapte
 twice the size of its weights is refused before it is built (`checkpoints.refuse_oversized`).
 """
 
+import argparse
 import json
 import os
 import sys
@@ -194,7 +195,7 @@ def step_refusals(actual, expected: dict, name: str) -> list[str]:
     if named:
         return named
     if set(actual) != set(expected) or actual.get("name") != expected.get("name"):
-        return [f"{name}: its fields {sorted(map(str, actual))[:5]} or name are not what CR writes"]
+        return [f"{name}: its fields or name are not what CR writes"]
     if len(actual["steps"]) != len(wanted):
         return [f"{name}: {len(actual['steps'])} steps; CR writes {len(wanted)} for config.json"]
     refusals = []
@@ -418,10 +419,9 @@ def tokenizer_refusals(config, trusted: str | None) -> list[str]:
 
 
 def checkpoint_type(name_or_path, hub_kwargs: dict | None = None) -> str | None:
-    """config.json's policy type (a checkpoint `report` passed)."""
+    """config.json's policy type, of a checkpoint `report` passed; None without a config.json."""
     path = checkpoint_file(str(name_or_path), CONFIG_FILE, hub_kwargs or {}, required=False)
-    value = read_json(path, CONFIG_FILE)[0] if path else None
-    return value.get("type") if isinstance(value, dict) else None
+    return read_json(path, CONFIG_FILE)[0]["type"] if path else None
 
 
 def refuse_unsafe(
@@ -437,16 +437,14 @@ def refuse_unsafe(
 
 def main(argv: list[str] | None = None) -> int:
     """Print each file's verdict; exit status 1 when any file is refused."""
-    args = sys.argv[1:] if argv is None else list(argv)
-    resuming = "--resume" in args
-    tokenizers = [a.removeprefix("--tokenizer_name=") for a in args if a.startswith("--tokenizer_name=")]
-    args = [a for a in args if a != "--resume" and not a.startswith("--tokenizer_name=")]
-    if len(args) != 1 or len(tokenizers) > 1:
-        print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
-        return 2
-    results = report(args[0], resuming=resuming, tokenizer=tokenizers[0] if tokenizers else None)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint", help="a checkpoint directory or a Hub repo id")
+    parser.add_argument("--resume", action="store_true", help="check train_config.json as a resumed run reads it")
+    parser.add_argument("--tokenizer_name", help="the tokenizer you trust, where config.json names another than PaliGemma's")  # fmt: skip
+    args = parser.parse_args(argv)
+    results = report(args.checkpoint, resuming=args.resume, tokenizer=args.tokenizer_name)
     if not results:
-        print(f"{args[0]} holds no {CONFIG_FILE}, processor file or {ADAPTER_CONFIG_FILE}: not a checkpoint")
+        print(f"{args.checkpoint} holds no {CONFIG_FILE}, processor file or {ADAPTER_CONFIG_FILE}: not a checkpoint")
         return 1
     for name, refusals in results.items():
         print(f"{name}: " + ("passes: it is what CR writes" if not refusals else "REFUSED"))

@@ -177,7 +177,9 @@ def test_the_command_reports_file_by_file(genuine, tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert check_checkpoint.main([str(tmp_path / "empty")]) == 1
     assert "not a checkpoint" in capsys.readouterr().out
-    assert check_checkpoint.main([]) == 2
+    with pytest.raises(SystemExit) as usage:
+        check_checkpoint.main([])
+    assert usage.value.code == 2
 
 
 def test_an_adapter_names_no_regular_expression_but_crs_default_targets(tmp_path):

@@ -6,6 +6,7 @@ import json
 import logging
 import math
 import os
+import re
 import shutil
 import sys
 import threading
@@ -122,10 +123,12 @@ def test_the_bound_itself_refuses_statistics_that_are_not_finite_naming_the_dim(
                                ([-1.0, -1.0], [math.inf, 1.0], "action dim 0 has min -1.0 and max inf")):  # fmt: skip
         with pytest.raises(ValueError, match="the.safetensors: " + message):
             ActionBound.of_postprocessor(postprocessor_of({"min": low, "max": high}), 0.1, "the.safetensors")
-    with pytest.raises(ValueError, match="the.safetensors: the unnormalizer holds no action min/max or q01/q99"):
+    with pytest.raises(ValueError, match=r"the.safetensors: the unnormalizer holds no action min/max or q01/q99: the policy cannot bound its actions \(save the processors with the dataset's statistics\)$"):  # fmt: skip
         ActionBound.of_postprocessor(postprocessor_of({"mean": [0.0, 0.0], "std": [1.0, 1.0]}, "MEAN_STD"), 0.1, "the.safetensors")  # fmt: skip
-    with pytest.raises(ValueError, match="the.json: no unnormalizer or absolute-actions step"):
-        ActionBound.of_postprocessor(PolicyProcessorPipeline(steps=postprocessor_of({"min": [0.0, 0.0], "max": [1.0, 1.0]}).steps[:1]), 0.1, "the.json")  # fmt: skip
+    steps = postprocessor_of({"min": [0.0, 0.0], "max": [1.0, 1.0]}).steps
+    for kept in (steps[:1], steps[1:]):
+        with pytest.raises(ValueError, match="the.json: no unnormalizer or absolute-actions step: not a CR postprocessor"):
+            ActionBound.of_postprocessor(PolicyProcessorPipeline(steps=kept), 0.1, "the.json")
 
 
 def test_the_bound_is_min_max_widened_by_the_margin_else_q01_q99():
@@ -137,6 +140,8 @@ def test_the_bound_is_min_max_widened_by_the_margin_else_q01_q99():
     assert (quantiles.low.tolist(), quantiles.high.tolist()) == ([1.0, 1.0], [3.0, 3.0])
     both = {"min": [0.0, 0.0], "max": [4.0, 4.0], "q01": [1.0, 1.0], "q99": [3.0, 3.0]}
     assert ActionBound.of_postprocessor(postprocessor_of(both, "QUANTILES"), 0.0).high.tolist() == [4.0, 4.0]
+    constant = ActionBound.of_postprocessor(postprocessor_of({"min": [0.0, 1.0], "max": [0.0, 1.0]}), 0.1)
+    assert (constant.low.tolist(), constant.high.tolist()) == ([0.0, 1.0], [0.0, 1.0])  # a constant dim is a bound
     # The policy's output y is unnormalised first: a = (y + 1) / 2 (max - min) + min.
     chunk = torch.tensor([[[1.0, 1.0], [2.0, 2.0], [2.5, 0.0], [-2.5, 0.0], [0.0, 3.01]]])
     # a = (2, 4), (3, 8) on the bound, (3.5, 0), (-1.5, 0), (1, 12.04)
@@ -165,6 +170,34 @@ def test_the_rename_map_is_the_loaders_and_a_step_cr_does_not_write_is_refused(g
     assert refusals(checkpoint) == []
     edit_json(checkpoint, POST, lambda v: v["steps"].insert(1, {"registry_name": "device_processor", "config": {}}))
     assert any("5 steps; CR writes 4" in line for line in refusals(checkpoint))
+
+
+@pytest.mark.parametrize(
+    "name, edit, refusal",
+    [(PRE, lambda v: v.update({"comment": "x"}), f"{PRE}: its fields or name are not what CR writes"),
+     (PRE, lambda v: v.update({"name": "policy_postprocessor"}), f"{PRE}: its fields or name are not what CR writes"),
+     (POST, lambda v: v["steps"][0].update({"state_file": PRE_STATE}), f"{POST}: step 0: 'state_file' is not '{POST_STATE}', the file CR writes"),
+     (PRE, lambda v: v["steps"][0]["config"].update({"rename_map": "os.system"}), f"{PRE}: step 0 (rename_observations_processor): 'config' differs from what CR writes for config.json in ['rename_map']"),
+     (PRE, lambda v: v["steps"][5]["config"].update({"chat_template": "x"}), "in ['chat_template']"),
+     (PRE, lambda v: v["steps"][6]["config"].pop("float_dtype"), "in ['float_dtype']"),
+     (PRE, lambda v: v["steps"][6]["config"].update({"non_blocking": None}), "in ['non_blocking']")],
+    ids=["a field", "the name", "another state file", "a rename map that is not one", "an extra key", "a key CR writes as None", "an extra key as None"],
+)  # fmt: skip
+def test_a_processor_file_is_compared_field_by_field(genuine, tmp_path, name, edit, refusal):
+    checkpoint = copy_of(genuine, tmp_path)
+    edit_json(checkpoint, name, edit)
+    assert any(refusal in line for line in refusals(checkpoint)), refusals(checkpoint)
+
+
+def test_first_line_reads_the_cause(tmp_path):
+    """What a refusal quotes of an error: the first line of its innermost cause, at most 300 characters."""
+    outer, inner = ValueError("outer"), KeyError("inner\nsecond")
+    outer.__cause__ = inner
+    assert check_checkpoint.first_line(outer) == "'inner\\nsecond'"
+    outer.__cause__, outer.__context__ = None, OSError("context")
+    assert check_checkpoint.first_line(outer) == "context"
+    assert check_checkpoint.first_line(ValueError()) == "ValueError"
+    assert check_checkpoint.first_line(ValueError("x" * 400)) == "x" * 300
 
 
 # ---------------------------------------------------------------- 3. the adapter's rank
@@ -225,14 +258,14 @@ def test_cr_writes_the_run_time_fields_at_their_defaults(genuine, tmp_path):
 
 
 # ---------------------------------------------------------------- 5. train_config.json
-def run_layout(genuine, tmp_path, **train_fields):
+def run_layout(genuine, tmp_path, policy_fields=None, **train_fields):
     """A lerobot-train run's layout around the genuine checkpoint, with LeRobot's train_config.json."""
     run = tmp_path / "run"
     checkpoint = run / "checkpoints" / "000002" / "pretrained_model"
     shutil.copytree(genuine, checkpoint)
     (run / "checkpoints" / "000002" / "training_state").mkdir()
     (run / "checkpoints" / "000002" / "training_state" / "training_step.json").write_text('{"step": 2}')
-    policy = json.loads((checkpoint / "config.json").read_text())
+    policy = json.loads((checkpoint / "config.json").read_text()) | (policy_fields or {})
     train = {"policy": policy, "output_dir": str(run), "batch_size": 4, "num_workers": 0} | train_fields
     (checkpoint / "train_config.json").write_text(json.dumps(train))
     return run, checkpoint
@@ -251,6 +284,42 @@ def test_a_resumed_train_config_is_checked_as_config_json_is(genuine, tmp_path, 
     assert any("'latent_codes_file' names a file the run would write" in line for line in refusals(checkpoint))
     edit_json(checkpoint, "train_config.json", lambda v: v.update({"num_workers": 10**6}))
     assert any("'num_workers' is not an int" in line for line in refusals(checkpoint))
+    run, checkpoint = run_layout(genuine, tmp_path / "warm", policy_fields={"pretrained_path": "lerobot/pi05_base"})
+    assert refusals(checkpoint, resuming=True) == []  # the base it started from is not what the model is
+
+
+def test_the_command_checks_a_run_as_resumed_with_resume(genuine, tmp_path, capsys):
+    run, checkpoint = run_layout(genuine, tmp_path, output_dir=str(tmp_path / "elsewhere"))
+    assert check_checkpoint.main([str(checkpoint)]) == 0  # evaluated, not resumed: output_dir unused
+    capsys.readouterr()
+    assert check_checkpoint.main([str(checkpoint), "--resume"]) == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert "train_config.json: REFUSED" in lines
+    assert any(line.startswith("  train_config.json: 'output_dir'") for line in lines), lines
+
+
+@pytest.mark.parametrize(
+    "edit, refusal",
+    [(lambda v: v.clear() or v.update({"steps": 1}), "train_config.json: not LeRobot's train config (a dict with a 'policy' dict)"),
+     (lambda v: v["policy"].pop("default_task"), "they differ in ['default_task']")],
+    ids=["no policy", "a field CR writes as None"],
+)  # fmt: skip
+def test_a_train_config_is_compared_field_by_field(genuine, tmp_path, edit, refusal):
+    run, checkpoint = run_layout(genuine, tmp_path)
+    edit_json(checkpoint, "train_config.json", edit)
+    assert any(refusal in line for line in refusals(checkpoint, resuming=True)), refusals(checkpoint, resuming=True)
+
+
+def test_an_adapter_names_modules_by_plain_names_of_at_most_200_characters(tmp_path):
+    def adapter(targets) -> dict:
+        return {"peft_type": "LORA", "base_model_name_or_path": "someone/base", "target_modules": targets}
+
+    assert check_checkpoint.adapter_refusals(adapter(["q_proj", "x" * 200]), str(tmp_path)) == []
+    for targets in (["x" * 201], [""], ["q_proj|v_proj"]):
+        assert check_checkpoint.adapter_refusals(adapter(targets), str(tmp_path)), targets
+    for itself in ("someone/cr-policy/", "someone/cr-policy"):  # a Hub id, with or without the slash
+        refused = check_checkpoint.adapter_refusals(adapter(["q_proj"]) | {"base_model_name_or_path": itself}, "someone/cr-policy")  # fmt: skip
+        assert refused == ["adapter_config.json: 'base_model_name_or_path' names the checkpoint itself"]
 
 
 def test_a_resumed_run_writes_only_into_the_run_that_holds_it(genuine, tmp_path, monkeypatch):
@@ -369,7 +438,12 @@ def test_a_loaded_policy_refuses_a_chunk_outside_its_bound_or_counts_it(tmp_path
     save_checkpoint(checkpoint, action_bias=1e3)
     batch = serving_batch(checkpoint)
     policy = CRPolicy.from_pretrained(checkpoint)
-    with pytest.raises(ActionOutOfBound, match="16 of 16 actions of the chunk .* outside .*not returned"):
+    refused = (
+        "16 of 16 actions of the chunk are not finite or lie outside the checkpoint's action bound (policy.action_margin): "
+        "not returned, so no robot receives them. To evaluate such a policy in simulation, pass "
+        "--policy.out_of_bound_actions=count (the chunk acts and the outside actions are counted)"
+    )
+    with pytest.raises(ActionOutOfBound, match=f"^{re.escape(refused)}$"):
         policy.select_action(batch)
     assert len(policy._action_queue) == 0
     config = CRConfig.from_pretrained(checkpoint)
@@ -380,7 +454,8 @@ def test_a_loaded_policy_refuses_a_chunk_outside_its_bound_or_counts_it(tmp_path
         policy.reset()
         policy.select_action(batch)
     assert (policy.bound_counter.outside, policy.bound_counter.checked) == (32, 32)
-    assert "(32 of 32 actions so far)" in caplog.text
+    counted = "CR: 16 of 16 actions of the chunk are not finite or lie outside the checkpoint's action bound (policy.action_margin) (32 of 32 actions so far)"  # fmt: skip
+    assert counted in caplog.messages
     genuine = tmp_path / "genuine"
     save_checkpoint(genuine)
     policy = CRPolicy.from_pretrained(genuine)
@@ -412,6 +487,37 @@ def serving_batch(checkpoint) -> dict:
         "task": "reach",
     }
     return preprocessor(frame)
+
+
+def test_the_bound_allows_float32_rounding_and_no_more():
+    """The slack is 1e-6 (1 + |a|): 1.5e-6 past a bound at 0 is outside, 0.9e-6 is not."""
+    bound = ActionBound(torch.zeros(1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64), lambda a: a)
+    chunk = torch.tensor([[[1.5e-6], [0.9e-6], [-1.5e-6], [-0.9e-6]]])
+    assert bound.outside(chunk).tolist() == [[True, False, True, False]]
+
+
+def test_the_bound_of_a_checkpoint_names_its_file(tmp_path):
+    """Past every file check (the bound built straight from a checkpoint with NaN statistics)."""
+    checkpoint = tmp_path / "checkpoint"
+    save_checkpoint(checkpoint)
+    edit_statistics(checkpoint, files=(POST_STATE,), action__min=math.nan)
+    with pytest.raises(ValueError, match=f"^{checkpoint}/{POST}: action dim 0 has min nan and max 10.0"):
+        ActionBound.of_checkpoint(checkpoint, 0.1)
+
+
+def test_a_hub_checkpoint_holds_its_bound(tmp_path):
+    """A repo in a Hub cache of the command line's (--policy.pretrained_revision, a cache_dir)."""
+    save_checkpoint(tmp_path / "checkpoint")
+    revision = "1" * 40
+    repo = tmp_path / "cache" / "models--someone--cr-policy"
+    shutil.copytree(tmp_path / "checkpoint", repo / "snapshots" / revision)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(revision)
+    (repo / ".no_exist" / revision).mkdir(parents=True)
+    for name in ("adapter_config.json", "teacher.safetensors", "train_config.json"):
+        (repo / ".no_exist" / revision / name).touch()
+    policy = CRPolicy.from_pretrained("someone/cr-policy", cache_dir=str(tmp_path / "cache"), revision=revision, local_files_only=True)  # fmt: skip
+    assert policy.action_bound.high.tolist() == [12.0, 12.0]
 
 
 def test_the_bound_measures_a_relative_action_as_its_statistics_do(tmp_path):
