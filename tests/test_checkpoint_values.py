@@ -148,6 +148,44 @@ def test_the_bound_is_min_max_widened_by_the_margin_else_q01_q99():
     assert bound.outside(chunk).tolist() == [[False, False, True, True, True]]
 
 
+def test_statistics_have_the_shapes_of_the_features_config_json_declares(genuine, tmp_path):
+    """As lerobot-train writes them, camera statistics (3, 1, 1) and counts included; then one of
+    the wrong shape, and a key that is no statistic."""
+    checkpoint = copy_of(genuine, tmp_path)
+    per_dim = {"min": torch.full((2,), -10.0), "max": torch.full((2,), 10.0), "q01": -torch.ones(2), "q99": torch.ones(2), "count": torch.tensor([40])}  # fmt: skip
+    camera = {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.2), "count": torch.tensor([40])}
+    stats = {"observation.state": per_dim, "action": per_dim, "observation.images.front": camera}
+    for pipeline in make_cr_pre_post_processors(CRConfig.from_pretrained(checkpoint), stats):
+        pipeline.save_pretrained(checkpoint)
+    assert refusals(checkpoint) == []
+    for key, tensor, refusal in (
+        ("observation.images.front.mean", torch.full((3,), 0.5), "'observation.images.front.mean' has shape (3,); config.json's observation.images.front implies (3, 1, 1)"),  # fmt: skip
+        ("action.min", torch.full((3,), -10.0), "'action.min' has shape (3,); config.json's action implies (2,)"),
+        ("action.evil", torch.zeros(2), "'action.evil' is not a statistic LeRobot computes (min, max, mean, std, count, q01, q10, q50, q90, q99)"),  # fmt: skip
+    ):
+        edited = copy_of(checkpoint, tmp_path, key)
+        save_file(load_file(edited / POST_STATE) | {key: tensor}, edited / POST_STATE)
+        assert f"{POST_STATE}: {refusal}" in refusals(edited), refusals(edited)
+    edited = copy_of(checkpoint, tmp_path, "one file's own statistic")  # the files agree with each other
+    save_file(load_file(edited / PRE_STATE) | {"action.mean": torch.zeros(2)}, edited / PRE_STATE)
+    assert f"{PRE_STATE}: its keys or shapes are not those CR writes with the checkpoint's statistics" in refusals(edited)
+
+
+def test_files_past_their_size_or_format_are_refused_by_name(genuine, tmp_path):
+    """JSON and statistics files are read only up to 1 MiB, and only as what they claim to be."""
+    cap = check_checkpoint.MAX_FILE_BYTES
+    for name, content, refusal in (
+        (POST_STATE, b"x" * (cap + 1), f"{POST_STATE}: over {cap} bytes: CR's statistics are a few KB"),
+        (POST_STATE, b"garbage", f"{POST_STATE}: not a safetensors file (SafetensorError)"),
+        (PRE, b" " * (cap + 1), f"{PRE}: over {cap} bytes: CR writes a few KB"),
+        (PRE, b"{", f"{PRE}: not readable JSON (JSONDecodeError)"),
+        (PRE, b"[" * 100000, f"{PRE}: not readable JSON (RecursionError)"),
+    ):
+        checkpoint = copy_of(genuine, tmp_path, f"{name}_{len(content)}")
+        (checkpoint / name).write_bytes(content)
+        assert refusal in refusals(checkpoint), refusals(checkpoint)
+
+
 # ---------------------------------------------------------------- 2. a processor step's config values
 @pytest.mark.parametrize(
     "name, step, field, value",
@@ -178,10 +216,11 @@ def test_the_rename_map_is_the_loaders_and_a_step_cr_does_not_write_is_refused(g
      (PRE, lambda v: v.update({"name": "policy_postprocessor"}), f"{PRE}: its fields or name are not what CR writes"),
      (POST, lambda v: v["steps"][0].update({"state_file": PRE_STATE}), f"{POST}: step 0: 'state_file' is not '{POST_STATE}', the file CR writes"),
      (PRE, lambda v: v["steps"][0]["config"].update({"rename_map": "os.system"}), f"{PRE}: step 0 (rename_observations_processor): 'config' differs from what CR writes for config.json in ['rename_map']"),
+     (PRE, lambda v: v["steps"][0]["config"].update({"rename_map": {"a": 1}}), "in ['rename_map']"),
      (PRE, lambda v: v["steps"][5]["config"].update({"chat_template": "x"}), "in ['chat_template']"),
      (PRE, lambda v: v["steps"][6]["config"].pop("float_dtype"), "in ['float_dtype']"),
      (PRE, lambda v: v["steps"][6]["config"].update({"non_blocking": None}), "in ['non_blocking']")],
-    ids=["a field", "the name", "another state file", "a rename map that is not one", "an extra key", "a key CR writes as None", "an extra key as None"],
+    ids=["a field", "the name", "another state file", "a rename map that is not one", "a rename map to a number", "an extra key", "a key CR writes as None", "an extra key as None"],
 )  # fmt: skip
 def test_a_processor_file_is_compared_field_by_field(genuine, tmp_path, name, edit, refusal):
     checkpoint = copy_of(genuine, tmp_path)
@@ -211,6 +250,22 @@ def test_an_adapter_rank_its_weights_do_not_hold_is_refused_before_peft_allocate
     start = time.monotonic()
     refused_everywhere(checkpoint, "'r' is 4000000; adapter_model.safetensors holds LoRA weights of rank [4]")
     assert time.monotonic() - start < 30
+
+
+def test_a_lora_rank_is_a_positive_int_both_lora_matrices_hold(tmp_path):
+    lora = {"peft_type": "LORA", "base_model_name_or_path": "someone/base"}
+    weights = tmp_path / "adapter_model.safetensors"
+    save_file({"a.lora_A.weight": torch.zeros(1, 4), "a.lora_B.weight": torch.zeros(4, 1)}, weights)
+    assert check_checkpoint.rank_refusals(lora | {"r": 1}, str(tmp_path), {}) == []
+    for rank in (0, "1", 1.0):
+        assert check_checkpoint.rank_refusals(lora | {"r": rank}, str(tmp_path), {}) == ["adapter_config.json: 'r' is not a positive int"]  # fmt: skip
+    save_file({"a.lora_A.weight": torch.zeros(1, 4), "a.lora_B.weight": torch.zeros(4, 8)}, weights)
+    assert check_checkpoint.rank_refusals(lora | {"r": 1}, str(tmp_path), {}) == [
+        "adapter_config.json: 'r' is 1; adapter_model.safetensors holds LoRA weights of rank [1, 8]"
+    ]
+    weights.write_bytes(b"garbage")
+    assert check_checkpoint.rank_refusals(lora | {"r": 1}, str(tmp_path), {})[0].startswith("adapter_model.safetensors: Error while deserializing")  # fmt: skip
+    assert check_checkpoint.rank_refusals({"peft_type": "IA3", "r": 10**9}, str(tmp_path), {}) == []  # no rank to allocate
 
 
 def test_the_size_check_counts_the_adapter(tmp_path):
@@ -317,6 +372,11 @@ def test_an_adapter_names_modules_by_plain_names_of_at_most_200_characters(tmp_p
     assert check_checkpoint.adapter_refusals(adapter(["q_proj", "x" * 200]), str(tmp_path)) == []
     for targets in (["x" * 201], [""], ["q_proj|v_proj"]):
         assert check_checkpoint.adapter_refusals(adapter(targets), str(tmp_path)), targets
+    for base in (None, 5, ""):
+        assert check_checkpoint.adapter_refusals(adapter(["q_proj"]) | {"base_model_name_or_path": base}, str(tmp_path)) == [
+            "adapter_config.json: 'base_model_name_or_path' names no base"
+        ]  # fmt: skip
+    assert check_checkpoint.adapter_refusals([], str(tmp_path)) == ["adapter_config.json: 'base_model_name_or_path' names no base"]  # fmt: skip
     for itself in ("someone/cr-policy/", "someone/cr-policy"):  # a Hub id, with or without the slash
         refused = check_checkpoint.adapter_refusals(adapter(["q_proj"]) | {"base_model_name_or_path": itself}, "someone/cr-policy")  # fmt: skip
         assert refused == ["adapter_config.json: 'base_model_name_or_path' names the checkpoint itself"]
