@@ -28,7 +28,9 @@ COST_LIMITS = {
 # The fields that choose how a run acts, not what the model is: the command line's, never a
 # checkpoint's. CR writes them at their defaults (`checkpoints.save_inference_files`) and refuses a
 # config.json that sets them (`check_checkpoint.py`).
-RUN_TIME_FIELDS = ("compile_model", "compile_mode", "latent_codes_file", "action_margin", "out_of_bound_actions")
+RUN_TIME_FIELDS = (
+    "compile_model", "compile_mode", "latent_codes_file", "action_margin", "out_of_bound_actions", "rtc_config",
+)  # fmt: skip
 OUT_OF_BOUND_CHOICES = ("refuse", "count")
 
 

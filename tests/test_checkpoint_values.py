@@ -290,7 +290,8 @@ def test_the_size_check_counts_the_adapter(tmp_path):
 @pytest.mark.parametrize(
     "field, value",
     [("compile_model", True), ("compile_mode", "default"), ("latent_codes_file", "/tmp/x.jsonl"),
-     ("action_margin", 100.0), ("out_of_bound_actions", "count")],
+     ("action_margin", 100.0), ("out_of_bound_actions", "count"),
+     ("rtc_config", {"enabled": True, "execution_horizon": 8})],  # lerobot-rollout --inference.type=rtc sets it
 )  # fmt: skip
 def test_how_a_run_acts_is_the_command_lines_never_the_checkpoints(genuine, tmp_path, field, value):
     """compile_model in config.json took the server's first call from 0.1 s to 78.7 s."""
