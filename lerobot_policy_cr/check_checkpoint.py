@@ -409,7 +409,14 @@ def tokenizer_refusals(config, trusted: str | None) -> list[str]:
     a tokenizer's files lie outside the checkpoint and run on every call (its pre-tokenizer's
     regular expressions, its vocabulary), so a checkpoint may not choose them."""
     name = getattr(config, "tokenizer_name", None)  # π0.5's config has none: PaliGemma's
-    if name in (None, PALIGEMMA_TOKENIZER, PACKAGED_TOKENIZER, trusted):
+    if name == trusted:
+        return []
+    if name in (None, PALIGEMMA_TOKENIZER) and os.path.exists(PALIGEMMA_TOKENIZER):
+        return [
+            f"{CONFIG_FILE}: a directory {PALIGEMMA_TOKENIZER!r} in the working directory would be loaded as "
+            "PaliGemma's tokenizer (transformers prefers a local path to the Hub): run from another directory"
+        ]
+    if name in (None, PALIGEMMA_TOKENIZER, PACKAGED_TOKENIZER):
         return []
     return [
         f"{CONFIG_FILE}: 'tokenizer_name' {str(name)[:100]!r} is neither PaliGemma's nor the packaged tokenizer: "

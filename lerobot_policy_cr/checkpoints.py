@@ -43,6 +43,8 @@ from .adapters import (
 )
 from .configuration_cr import RUN_TIME_FIELDS
 
+# The safetensors dtypes a network's weights are stored in: what `refuse_oversized` counts.
+WEIGHT_DTYPES = ("F16", "BF16", "F32", "F64")
 STUDENT_FILE = "model.safetensors"
 TEACHER_FILE = "teacher.safetensors"
 # With an adapter, the policy's buffers (model.safetensors holds them otherwise).
@@ -115,7 +117,8 @@ def load_policy(policy_class, name_or_path, config, hub_kwargs: dict, policy_kwa
 def refuse_oversized(policy_class, config, policy_kwargs: dict, weight_files: list[str], peft_config=None) -> None:
     """Refuse, before anything is allocated, a config that builds a network of more than twice the
     elements of its weights files (counted on the meta device, with the adapter of `peft_config`
-    injected, and in the files' headers): a few changed digits of a checkpoint's config.json
+    injected, and in the files' headers, of their floating tensors only: a bool or int8 tensor of
+    N bytes would buy 8 N bytes of float32 network): a few changed digits of a checkpoint's config.json
     (vocab_size, latent_dim) or adapter_config.json (r) would otherwise have the loader claim all
     memory before the strict load finds the mismatch. Twice leaves room for what a warm start adds
     (the thought interface, the embedding π0.5's file stores once)."""
@@ -129,7 +132,8 @@ def refuse_oversized(policy_class, config, policy_kwargs: dict, weight_files: li
     held = 0
     for file in weight_files:
         with safe_open(file, framework="pt") as weights:
-            held += sum(math.prod(weights.get_slice(k).get_shape()) for k in weights.keys())
+            slices = [weights.get_slice(k) for k in weights.keys()]
+            held += sum(math.prod(s.get_shape()) for s in slices if s.get_dtype() in WEIGHT_DTYPES)
     if needed > 2 * held + 2**20:
         raise ValueError(
             f"The config describes a network of {needed:,} elements; {', '.join(weight_files)} hold {held:,}: "

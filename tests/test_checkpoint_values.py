@@ -286,6 +286,39 @@ def test_the_size_check_counts_the_adapter(tmp_path):
             checkpoints.refuse_oversized(CRPolicy, config, {}, files, peft_config)
 
 
+def test_the_size_check_counts_floating_weights_only(genuine, tmp_path):
+    """A bool tensor of N bytes counted as N elements bought 8 N bytes of float32 network: a
+    vocab_size of 4,000,000 beside 385 MB of bool reached 5 GB before the strict load refused."""
+    config = CRConfig.from_pretrained(genuine)
+    weights = load_file(genuine / "model.safetensors")
+    large = CRConfig.from_pretrained(genuine)
+    large.vocab_size = 40_000  # about 8 M elements, where the weights hold 0.5 M
+    for name, config, state, refused in (
+        ("half", config, {k: v.half() if v.is_floating_point() else v for k, v in weights.items()}, False),
+        ("bool", large, {"junk": torch.zeros(2 * 10**7, dtype=torch.bool)}, True),
+        ("int8", large, {"junk": torch.zeros(2 * 10**7, dtype=torch.int8)}, True),
+    ):
+        save_file(state, tmp_path / f"{name}.safetensors")
+        if refused:
+            with pytest.raises(ValueError, match="does not belong to these weights"):
+                checkpoints.refuse_oversized(CRPolicy, config, {}, [str(tmp_path / f"{name}.safetensors")])
+        else:
+            checkpoints.refuse_oversized(CRPolicy, config, {}, [str(tmp_path / f"{name}.safetensors")])
+
+
+def test_paligemmas_tokenizer_is_never_a_directory_of_the_working_directory(genuine, tmp_path, monkeypatch):
+    """transformers loads a local directory named like a Hub id before the Hub: a checkpoint naming
+    PaliGemma's tokenizer, run from a directory holding one of that name, ran the stranger's (a
+    pre-tokenizer of 80 backtracking regexes held the first call past 100 s)."""
+    from lerobot_policy_cr.configuration_cr import PALIGEMMA_TOKENIZER
+
+    checkpoint = copy_of(genuine, tmp_path)
+    edit_json(checkpoint, "config.json", lambda v: v.update({"tokenizer_name": PALIGEMMA_TOKENIZER}))
+    (tmp_path / PALIGEMMA_TOKENIZER).mkdir(parents=True)
+    monkeypatch.chdir(tmp_path)
+    refused_everywhere(checkpoint, f"a directory {PALIGEMMA_TOKENIZER!r} in the working directory would be loaded")
+
+
 # ---------------------------------------------------------------- 4. run-time fields
 @pytest.mark.parametrize(
     "field, value",

@@ -44,7 +44,8 @@ def test_lerobot_train_logs_cr_losses_saves_the_teacher_and_resumes(tiny_dataset
     # Resume from step 3 in a copy of the run: teacher, curriculum and losses continue exactly.
     resumed = tmp_path / "resumed"
     config = resumable_copy(output, resumed, resume_step=3, last_step=6)
-    resumed_log = run_cli("lerobot-train", "--resume=true", f"--config_path={config}", cwd=tmp_path)
+    resume = ("--resume=true", f"--config_path={config}", f"--policy.tokenizer_name={tokenizer_dir}")  # trusted again
+    resumed_log = run_cli("lerobot-train", *resume, cwd=tmp_path)
     straight_parts, resumed_parts = (
         re.findall(r"step:(\d+) .*?( fm:.*)", log) for log in (straight_log, resumed_log)
     )
