@@ -567,10 +567,11 @@ def codes_of(process: subprocess.Popen) -> dict[str, int]:
 
 
 def test_no_other_client_stalls_the_session(tmp_path, monkeypatch):
-    """Under another process's load, every call of the robot's session is answered within a second
-    (each of the other's calls refused: PERMISSION_DENIED). On a free server the same load does
-    not hold up the robot's Ready: the checks of instructions take one worker at most (the
-    others refused at once: RESOURCE_EXHAUSTED), and the robot then opens its session."""
+    """Under another process's load, every call of the robot's session is answered within 1.5 s
+    (each of the other's calls refused: PERMISSION_DENIED; the slowest measured on 2 cores, at
+    7090f88 as now: 1.0-1.2 s). On a free server the same load does not hold up the robot's
+    Ready: the checks of instructions take one worker at most (the others refused at once:
+    RESOURCE_EXHAUSTED), and the robot then opens its session."""
     checkpoint = tmp_path / "checkpoint"
     save_checkpoint(checkpoint)
     monkeypatch.chdir(tmp_path)
@@ -587,14 +588,14 @@ def test_no_other_client_stalls_the_session(tmp_path, monkeypatch):
             reply = robot.stub.GetActions(services_pb2.Empty())
             slowest = max(slowest, time.monotonic() - start)
             assert reply.data and len(pickle.loads(reply.data)) == 8
-        assert slowest < 1.0, slowest
+        assert slowest < 1.5, slowest
         robot.stub.Ready(services_pb2.Empty())  # the session ends: the server is free
         time.sleep(0.5)
         for _ in range(5):
             start = time.monotonic()
             robot.stub.Ready(services_pb2.Empty())
             slowest = max(slowest, time.monotonic() - start)
-        assert slowest < 1.0, slowest
+        assert slowest < 1.5, slowest
         codes = codes_of(load)
         assert codes["PERMISSION_DENIED"] > 100, codes
         assert codes.get("RESOURCE_EXHAUSTED", 0) > 0, codes  # instructions checked one at a time
