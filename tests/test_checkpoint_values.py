@@ -322,7 +322,7 @@ def test_paligemmas_tokenizer_is_never_a_directory_of_the_working_directory(genu
 # ---------------------------------------------------------------- 4. run-time fields
 @pytest.mark.parametrize(
     "field, value",
-    [("compile_model", True), ("compile_mode", "default"), ("latent_codes_file", "/tmp/x.jsonl"),
+    [("compile_model", True), ("compile_mode", "default"), ("latent_codes_file", "codes.jsonl"),
      ("action_margin", 100.0), ("out_of_bound_actions", "count"),
      ("rtc_config", {"enabled": True, "execution_horizon": 8})],  # lerobot-rollout --inference.type=rtc sets it
 )  # fmt: skip
@@ -369,7 +369,7 @@ def test_a_resumed_train_config_is_checked_as_config_json_is(genuine, tmp_path, 
         CRConfig(chunk_size=100000, n_action_steps=16)  # what lerobot-train decodes it into, CLI or file
     edit_json(checkpoint, "train_config.json", lambda v: v["policy"].update({"chunk_size": 16, "num_inference_steps": 3}))  # fmt: skip
     assert any("its policy is not the checkpoint's config.json (they differ in ['num_inference_steps'])" in line for line in refusals(checkpoint))  # fmt: skip
-    edit_json(checkpoint, "train_config.json", lambda v: v["policy"].update({"num_inference_steps": 10, "latent_codes_file": "/tmp/x"}))  # fmt: skip
+    edit_json(checkpoint, "train_config.json", lambda v: v["policy"].update({"num_inference_steps": 10, "latent_codes_file": "codes.jsonl"}))  # fmt: skip
     assert any("'latent_codes_file' names a file the run would write" in line for line in refusals(checkpoint))
     edit_json(checkpoint, "train_config.json", lambda v: v.update({"num_workers": 10**6}))
     assert any("'num_workers' is not an int" in line for line in refusals(checkpoint))
