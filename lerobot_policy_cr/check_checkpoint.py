@@ -15,8 +15,8 @@ checkpoint at start.
 One rule: a checkpoint passes when it is what CR writes.
 - Every file read from it is a regular file inside it (`checkpoints.checkpoint_file`: no link,
   FIFO or device); JSON and statistics files are at most `MAX_FILE_BYTES`.
-- config.json decodes as `CRConfig` (as `PI05Config` for a π0.5 base of a warm start), so every
-  field is within its limits and one call's lengths within `CALL_LIMITS`
+- config.json is there and decodes as `CRConfig` (as `PI05Config` for a π0.5 base of a warm
+  start), so every field is within its limits and one call's lengths within `CALL_LIMITS`
   (`configuration_cr.cost_refusals`), and its run-time fields
   (`configuration_cr.RUN_TIME_FIELDS`, how a run acts) are at their defaults: the command line's.
 - Each processor file is, step for step and value for value, what CR's processor factory writes
@@ -26,11 +26,14 @@ One rule: a checkpoint passes when it is what CR writes.
   keys and shapes, finite, low <= high (`processor_cr.statistics_refusals`).
 - Its tokenizer is PaliGemma's or the packaged one, unless the command line names it
   (`tokenizer_refusals`): a tokenizer's files are outside the checkpoint and run on every call.
-- An adapter (adapter_config.json) names a base other than the checkpoint, no regular expression
-  but CR's default targets, and the LoRA rank its weights hold.
+- An adapter (adapter_config.json) is a LoRA on a base other than the checkpoint, names no regular
+  expression but CR's default targets, and the rank its weights hold.
 - train_config.json's policy is config.json's (its run-time fields are the run's own command line,
   as LeRobot recorded it; a latent-codes file aside) and, when the run is resumed, its output_dir
-  is the run that holds the checkpoint.
+  is the run that holds the checkpoint, and it adds no adapter the checkpoint does not hold.
+- A config handed to the policy with the checkpoint (LeRobot's CLIs read config.json at the Hub's
+  main revision and load the checkpoint at `pretrained_revision`) sets no run-time field the
+  command line does not name (`handed_config_refusals`).
 Safetensors files hold tensors only; a config that would build a network (adapter included) over
 twice the size of its weights is refused before it is built (`checkpoints.refuse_oversized`).
 """
@@ -44,6 +47,7 @@ from pathlib import Path
 
 import draccus
 import torch
+from lerobot.configs import parser
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from safetensors import safe_open
 from safetensors.torch import load_file
@@ -121,6 +125,20 @@ def decode_config(value, name: str = CONFIG_FILE):
                 f"remove it and pass --policy.{field}=... when you run the policy"
             )
     return config, refusals
+
+
+def handed_config_refusals(config) -> list[str]:
+    """A config handed to the policy with its checkpoint (`CRPolicy.from_pretrained(config=...)`, as
+    LeRobot's CLIs do) sets a run-time field only where the command line names it: those CLIs read
+    a Hub repo's config.json at its main revision and load (and CR checks) the checkpoint at
+    `pretrained_revision`, so any other value may come from a config.json CR never checked."""
+    defaults = type(config)()
+    return [
+        f"policy.{field} is {repr(getattr(config, field))[:100]}, but the command line does not name it: how a run "
+        f"acts is the command line's (--policy.{field}=...), never a checkpoint's config.json"
+        for field in RUN_TIME_FIELDS
+        if getattr(config, field) != getattr(defaults, field) and parser.parse_arg(f"policy.{field}") is None
+    ]
 
 
 def model_fields(value: dict) -> dict:
@@ -268,7 +286,7 @@ def processor_report(name_or_path, hub_kwargs: dict, config, files: dict) -> dic
 
 
 # ------------------------------------------------------------------------------ adapters
-def adapter_refusals(adapter, name_or_path: str, hub_kwargs: dict | None = None) -> list[str]:
+def adapter_refusals(adapter, name_or_path: str, hub_kwargs: dict) -> list[str]:
     """The base must be another checkpoint; PEFT runs each regular expression of the config over
     every module name, and a stranger's may never end (catastrophic backtracking holds the GIL):
     only CR's default targets are a regex, other targets a list of module names. A LoRA rank must
@@ -278,12 +296,16 @@ def adapter_refusals(adapter, name_or_path: str, hub_kwargs: dict | None = None)
         return [f"{ADAPTER_CONFIG_FILE}: 'base_model_name_or_path' names no base"]
     if same_checkpoint(base, name_or_path):
         return [f"{ADAPTER_CONFIG_FILE}: 'base_model_name_or_path' names the checkpoint itself"]
-    return pattern_refusals(adapter) or rank_refusals(adapter, name_or_path, hub_kwargs or {})
+    return peft_refusals(adapter) or rank_refusals(adapter, name_or_path, hub_kwargs)
 
 
-def pattern_refusals(adapter: dict) -> list[str]:
-    """The regular expressions of a PEFT config (`adapter_refusals`), checked on a run's own
-    --peft flags too, so that no run writes an adapter it could not load back."""
+def peft_refusals(adapter: dict) -> list[str]:
+    """What a PEFT config may be (`adapter_refusals`), checked on a run's own --peft flags too, so
+    that no run writes an adapter it could not load back: a LoRA (other methods allocate what no
+    weight file holds: RandLoRA's projections are buffers of r rows), regular expressions only
+    CR's default targets."""
+    if adapter.get("peft_type") != "LORA":
+        return [f"{ADAPTER_CONFIG_FILE}: 'peft_type' is {str(adapter.get('peft_type'))[:40]!r}: CR trains and loads LoRA adapters only"]  # fmt: skip
     refusals = []
     for name in ("target_modules", "exclude_modules"):
         value = adapter.get(name)
@@ -297,8 +319,6 @@ def pattern_refusals(adapter: dict) -> list[str]:
 
 def rank_refusals(adapter: dict, name_or_path: str, hub_kwargs: dict) -> list[str]:
     """A LoRA config's r against the shapes of adapter_model.safetensors: lora_A (r, in), lora_B (out, r)."""
-    if adapter.get("peft_type") != "LORA":
-        return []
     rank = adapter.get("r", LORA_DEFAULT_RANK)
     if type(rank) is not int or rank < 1:
         return [f"{ADAPTER_CONFIG_FILE}: 'r' is not a positive int"]
@@ -352,6 +372,8 @@ def train_config_refusals(value, config_value, checkpoint_dir: str, resuming: bo
         if field in value and not (type(value[field]) is int and 0 <= value[field] <= limit):
             refusals.append(f"{name}: {field!r} is not an int from 0 to {limit}")
     if resuming:
+        if value.get("peft") is not None and not os.path.lexists(Path(checkpoint_dir) / ADAPTER_CONFIG_FILE):
+            refusals.append(f"{name}: 'peft' adds an adapter the checkpoint does not hold: a resumed run trains what it saved")  # fmt: skip
         state = Path(checkpoint_dir).resolve().parent / "training_state"
         for entry in sorted(state.iterdir()) if state.is_dir() else []:
             if not entry.is_symlink() and entry.is_file():
@@ -372,8 +394,8 @@ def report(
     name_or_path, hub_kwargs: dict | None = None, resuming: bool = False, tokenizer: str | None = None
 ) -> dict[str, list[str]]:
     """{file: refusals} for each file of the checkpoint that says what it is or how it loads; an
-    empty list is a file that passed. Files it does not have are not listed. `tokenizer`: the
-    tokenizer the command line names (`tokenizer_refusals`)."""
+    empty list is a file that passed. Optional files it does not have are not listed. `tokenizer`:
+    the tokenizer the command line names (`tokenizer_refusals`)."""
     hub_kwargs = hub_kwargs or {}
     name_or_path = str(name_or_path)
     names = [CONFIG_FILE, *PROCESSOR_FILES, ADAPTER_CONFIG_FILE]
@@ -387,6 +409,8 @@ def report(
             results[name] = [f"{name}: {first_line(error)}"]
             continue
         if path is None:
+            if name == CONFIG_FILE:
+                results[name] = [f"{name}: missing: every checkpoint CR (or π0.5) writes holds its {name}"]
             continue
         values[name], unreadable = read_json(path, name)
         results[name] = [unreadable] if unreadable else []
@@ -397,6 +421,8 @@ def report(
     processors = {name: values[name] for name in PROCESSOR_FILES if name in values and not results[name]}
     if config is not None and not results[CONFIG_FILE]:
         results |= processor_report(name_or_path, hub_kwargs, config, processors)
+    else:
+        results |= {name: [f"{name}: not compared: {CONFIG_FILE}, which says what it must be, is refused"] for name in processors}  # fmt: skip
     if ADAPTER_CONFIG_FILE in values and not results[ADAPTER_CONFIG_FILE]:
         results[ADAPTER_CONFIG_FILE] = adapter_refusals(values[ADAPTER_CONFIG_FILE], name_or_path, hub_kwargs)
     if TRAIN_CONFIG_FILE in values and not results[TRAIN_CONFIG_FILE]:
@@ -425,10 +451,9 @@ def tokenizer_refusals(config, trusted: str | None) -> list[str]:
     ]
 
 
-def checkpoint_type(name_or_path, hub_kwargs: dict | None = None) -> str | None:
-    """config.json's policy type, of a checkpoint `report` passed; None without a config.json."""
-    path = checkpoint_file(str(name_or_path), CONFIG_FILE, hub_kwargs or {}, required=False)
-    return read_json(path, CONFIG_FILE)[0]["type"] if path else None
+def checkpoint_type(name_or_path, hub_kwargs: dict | None = None) -> str:
+    """config.json's policy type, of a checkpoint `report` passed."""
+    return read_json(checkpoint_file(str(name_or_path), CONFIG_FILE, hub_kwargs or {}, required=True), CONFIG_FILE)[0]["type"]  # fmt: skip
 
 
 def refuse_unsafe(
@@ -444,15 +469,13 @@ def refuse_unsafe(
 
 def main(argv: list[str] | None = None) -> int:
     """Print each file's verdict; exit status 1 when any file is refused."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("checkpoint", help="a checkpoint directory or a Hub repo id")
-    parser.add_argument("--resume", action="store_true", help="check train_config.json as a resumed run reads it")
-    parser.add_argument("--tokenizer_name", help="the tokenizer you trust, where config.json names another than PaliGemma's")  # fmt: skip
-    args = parser.parse_args(argv)
+    arguments = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    arguments.add_argument("checkpoint", help="a checkpoint directory or a Hub repo id")
+    arguments.add_argument("--resume", action="store_true", help="check train_config.json as a resumed run reads it")
+    arguments.add_argument("--tokenizer_name", help="the tokenizer you trust, where config.json names another than PaliGemma's")  # fmt: skip
+    args = arguments.parse_args(argv)
+    sys.stdout.reconfigure(errors="backslashreplace")  # a file's name may hold any code point
     results = report(args.checkpoint, resuming=args.resume, tokenizer=args.tokenizer_name)
-    if not results:
-        print(f"{args.checkpoint} holds no {CONFIG_FILE}, processor file or {ADAPTER_CONFIG_FILE}: not a checkpoint")
-        return 1
     for name, refusals in results.items():
         print(f"{name}: " + ("passes: it is what CR writes" if not refusals else "REFUSED"))
         for refusal in refusals:

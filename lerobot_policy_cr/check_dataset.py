@@ -11,15 +11,21 @@ dataset's stats (π0.5's processors of a `lerobot/pi05_base` warm start included
 """
 
 import argparse
+import os
 import sys
+from pathlib import Path
+
+import numpy as np
 
 from lerobot.datasets import LeRobotDatasetMetadata
 from lerobot.datasets.io_utils import write_stats
-from lerobot.utils.constants import ACTION, OBS_STATE
+from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_STATE
 
+from .checkpoints import irregular
 from .configuration_cr import CRConfig
 from .processor_cr import repair_degenerate_quantiles, statistics_refusals
 
+MAX_META_JSON_BYTES = 64 << 20  # info.json and stats.json: a few KB, a few MB for many features
 QUANTILE_FIX = (
     "python -m lerobot.scripts.augment_dataset_quantile_stats --repo-id={repo_id} --root=<dataset root>"
 )
@@ -46,8 +52,8 @@ def meta_refusals(meta: LeRobotDatasetMetadata) -> list[str]:
             refusals.append(f"meta/info.json: feature {str(key)[:80]!r} has no 'dtype' string")
         elif not (isinstance(shape, list | tuple) and shape and all(type(n) is int and n > 0 for n in shape)):
             refusals.append(f"meta/info.json: feature {key!r} 'shape' is not a list of positive ints")
-        elif not (names is None or isinstance(names, list) or isinstance(names, dict) and all(isinstance(g, list) for g in names.values())):  # fmt: skip
-            refusals.append(f"meta/info.json: feature {key!r} 'names' is not a list or a dict of lists")
+        elif not (names is None or is_names(names) or isinstance(names, dict) and all(is_names(g) for g in names.values())):  # fmt: skip
+            refusals.append(f"meta/info.json: feature {key!r} 'names' is not a list or a dict of lists of strings")
         elif feature["dtype"] in ("image", "video") and len(shape) != 3:
             refusals.append(f"meta/info.json: camera {key!r} 'shape' is not [height, width, channels]")
     for key in (OBS_STATE, ACTION):
@@ -63,8 +69,33 @@ def meta_refusals(meta: LeRobotDatasetMetadata) -> list[str]:
         shape = features[key].get("shape") if isinstance(features.get(key), dict) else None
         shape = shape if isinstance(shape, list | tuple) and shape and type(shape[0]) is int else None
         for name, values in (stats.get(key) if isinstance(stats.get(key), dict) else {}).items():
-            if name != "count" and shape and hasattr(values, "__len__") and len(values) != shape[0]:
-                refusals.append(f"meta/stats.json: '{key}' {name} has {len(values)} values; the feature has {shape[0]} dims")  # fmt: skip
+            if name != "count" and shape and np.shape(values) != (shape[0],):
+                refusals.append(f"meta/stats.json: '{key}' {name} has shape {np.shape(values)}; the feature has {shape[0]} dims: one value a dim")  # fmt: skip
+    return refusals
+
+
+def is_names(value) -> bool:
+    return isinstance(value, list) and all(isinstance(name, str) for name in value)
+
+
+def meta_file_refusals(root: Path) -> list[str]:
+    """meta/'s files must be regular files, checked without following a link (a FIFO blocks the
+    reader, a device never ends, a link reads from outside the dataset), its JSON files at most
+    `MAX_META_JSON_BYTES`."""
+    meta = root / "meta"
+    if not os.path.lexists(meta):
+        return []  # LeRobot's reader names what is missing
+    if meta.is_symlink() or not meta.is_dir():
+        return [f"meta is {irregular(meta) or 'not a directory'}: a dataset's meta/ is a directory inside it"]
+    refusals = []
+    for path in sorted(meta.rglob("*")):
+        name = path.relative_to(root).as_posix()[:120]
+        if path.is_dir() and not path.is_symlink():
+            continue
+        if kind := irregular(path):
+            refusals.append(f"{name} is {kind}: a dataset's meta/ files are regular files inside it")
+        elif path.suffix in (".json", ".jsonl") and path.stat().st_size > MAX_META_JSON_BYTES:
+            refusals.append(f"{name}: over {MAX_META_JSON_BYTES} bytes: LeRobot's meta/ JSON files are a few KB")
     return refusals
 
 
@@ -169,6 +200,12 @@ def main(argv: list[str] | None = None) -> int:
         empty_cameras=args.empty_cameras,
         device="cpu",
     )
+    sys.stdout.reconfigure(errors="backslashreplace")  # a dataset's names may hold any code point
+    sys.stderr.reconfigure(errors="backslashreplace")
+    root = Path(args.root) if args.root else HF_LEROBOT_HOME / args.repo_id
+    if root.is_dir() and (refusals := meta_file_refusals(root)):
+        print("\n".join(f"! {line}" for line in refusals), file=sys.stderr)
+        return 1
     try:
         meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
     except Exception as error:  # LeRobot's reader: a missing or malformed meta/ file

@@ -128,7 +128,7 @@ def refuse_oversized(policy_class, config, policy_kwargs: dict, weight_files: li
         shell = policy_class(on_meta, **policy_kwargs)
         if peft_config is not None:
             add_adapter(shell.model, copy.deepcopy(peft_config))
-    needed = sum(t.numel() for t in shell.state_dict().values())
+    needed = sum(t.numel() for t in (*shell.parameters(), *shell.buffers()))  # buffers: saved or not
     held = 0
     for file in weight_files:
         with safe_open(file, framework="pt") as weights:
@@ -250,10 +250,16 @@ def refuse_irregular(path: str, filename: str, inside: Path | None) -> None:
         if not target.is_relative_to(Path(os.path.realpath(inside))):
             raise ValueError(f"{filename} is a link out of the Hub cache's repo folder: not a file of the checkpoint")
         path = str(target)
-    mode = os.lstat(path).st_mode
-    if not stat.S_ISREG(mode):
-        kind = "a symlink" if stat.S_ISLNK(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a regular file"
+    if kind := irregular(path):
         raise ValueError(f"{filename} is {kind}: a checkpoint's files are regular files inside it (copy the file in)")
+
+
+def irregular(path) -> str | None:
+    """What `path` is when it is not a regular file, checked without following a link; else None."""
+    mode = os.lstat(path).st_mode
+    if stat.S_ISREG(mode):
+        return None
+    return "a symlink" if stat.S_ISLNK(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a regular file"
 
 
 def repo_lacks_file(error: Exception, repo_id: str, filename: str, hub_kwargs: dict) -> bool:

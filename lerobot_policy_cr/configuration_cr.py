@@ -26,10 +26,12 @@ COST_LIMITS = {
     "action_chunk_len": 1000, "action_stride": 1000,
 }  # fmt: skip
 # The fields that choose how a run acts, not what the model is: the command line's, never a
-# checkpoint's. CR writes them at their defaults (`checkpoints.save_inference_files`) and refuses a
-# config.json that sets them (`check_checkpoint.py`).
+# checkpoint's. CR writes them at their defaults (`checkpoints.save_inference_files`), refuses a
+# config.json that sets them, and a config handed to the policy that sets one the command line does
+# not name (`check_checkpoint.py`). `pretrained_revision` chooses the commit LeRobot's CLIs load.
 RUN_TIME_FIELDS = (
     "compile_model", "compile_mode", "latent_codes_file", "action_margin", "out_of_bound_actions", "rtc_config",
+    "pretrained_revision",
 )  # fmt: skip
 OUT_OF_BOUND_CHOICES = ("refuse", "count")
 

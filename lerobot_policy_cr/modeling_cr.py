@@ -37,7 +37,7 @@ from torch import Tensor, nn
 from .action_bound import POSTPROCESSOR_FILE, ActionBound, BoundCounter
 from .adapters import adapter_config, add_adapter, check_same_adapter, default_targets
 from .backbone import CRPaliGemmaWithExpert, gemma_config
-from .check_checkpoint import checkpoint_type, pattern_refusals, refuse_unsafe
+from .check_checkpoint import checkpoint_type, handed_config_refusals, peft_refusals, refuse_unsafe
 from .checkpoints import HUB_KWARGS, checkpoint_file, load_policy, save_training_checkpoint
 from .compiling import compiled
 from .configuration_cr import CRConfig
@@ -640,7 +640,7 @@ class CRPolicy(PI05Policy):
             logging.info("CR: the adapter was loaded with the checkpoint; training goes on with it.")
             return self
         self._validate_peft_config(requested)
-        if refusals := pattern_refusals(requested.to_dict()):
+        if refusals := peft_refusals(requested.to_dict()):
             raise ValueError(f"--peft: {refusals[0].removeprefix('adapter_config.json: ')} (a checkpoint's is refused when loaded)")  # fmt: skip
         base = str(self.config.pretrained_path)
         requested.base_model_name_or_path = str(Path(base).resolve()) if os.path.isdir(base) else base
@@ -684,7 +684,10 @@ class CRPolicy(PI05Policy):
         dir), strictly (`checkpoints.load_policy`). The teacher is read from teacher.safetensors
         when the policy trains (resume), else it starts as the loaded student. A checkpoint that
         is not what CR writes is refused before any of it loads (`check_checkpoint.py`; the
-        command line's --resume and --policy.tokenizer_name are read for it): lerobot-eval,
+        command line's --resume and --policy.tokenizer_name are read for it), and so is a `config`
+        that sets a run-time field the command line does not name (a resumed run's are its own
+        train_config.json's; in Python, set them on the loaded `policy.config`, the margin by
+        `policy.action_bound = ActionBound.of_checkpoint(path, margin)`): lerobot-eval,
         lerobot-rollout and lerobot-train make the policy before they load its processors. A CR
         checkpoint's policy holds the action bound of its postprocessor's statistics."""
         hub_kwargs = {k: kwargs.pop(k) for k in HUB_KWARGS if k in kwargs}
@@ -692,6 +695,8 @@ class CRPolicy(PI05Policy):
             kwargs.pop(unused, None)
         resuming, tokenizer = parser.parse_arg("resume") == "true", parser.parse_arg("policy.tokenizer_name")
         refuse_unsafe(pretrained_name_or_path, hub_kwargs, resuming, tokenizer)
+        if config is not None and not resuming and (refusals := handed_config_refusals(config)):
+            raise ValueError(f"Refusing to load {pretrained_name_or_path} with this config:\n  " + "\n  ".join(refusals))  # fmt: skip
         if config is None:
             config = CRConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
         policy = load_policy(cls, pretrained_name_or_path, config, hub_kwargs, kwargs)

@@ -176,7 +176,10 @@ def test_the_command_reports_file_by_file(genuine, tmp_path, capsys):
     assert f"{POST}: REFUSED" in lines and f"{PRE}: passes: it is what CR writes" in lines
     (tmp_path / "empty").mkdir()
     assert check_checkpoint.main([str(tmp_path / "empty")]) == 1
-    assert "not a checkpoint" in capsys.readouterr().out
+    assert capsys.readouterr().out.splitlines() == [
+        "config.json: REFUSED",
+        "  config.json: missing: every checkpoint CR (or π0.5) writes holds its config.json",
+    ]
     with pytest.raises(SystemExit) as usage:
         check_checkpoint.main([])
     assert usage.value.code == 2
@@ -196,7 +199,7 @@ def test_an_adapter_names_no_regular_expression_but_crs_default_targets(tmp_path
         adapter(target_modules=["q_proj", "gemma_expert.model.layers.0.self_attn.v_proj"], rank_pattern={}),
     )
     for config in passing:
-        assert check_checkpoint.adapter_refusals(config, str(tmp_path)) == []
+        assert check_checkpoint.adapter_refusals(config, str(tmp_path), {}) == []
     refused = {
         "target_modules": adapter(target_modules="(.*)*x"),
         "exclude_modules": adapter(exclude_modules="(a+)+$"),
@@ -205,8 +208,8 @@ def test_an_adapter_names_no_regular_expression_but_crs_default_targets(tmp_path
         "layers_pattern": adapter(layers_pattern="(.*)*x"),
     }
     for name, config in refused.items():
-        assert [f"adapter_config.json: {name!r}" in line for line in check_checkpoint.adapter_refusals(config, str(tmp_path))] == [True], name  # fmt: skip
-    assert check_checkpoint.adapter_refusals(adapter(target_modules=["a(.*)*"]), str(tmp_path))
+        assert [f"adapter_config.json: {name!r}" in line for line in check_checkpoint.adapter_refusals(config, str(tmp_path), {})] == [True], name  # fmt: skip
+    assert check_checkpoint.adapter_refusals(adapter(target_modules=["a(.*)*"]), str(tmp_path), {})
 
 
 @pytest.mark.parametrize("field, value", [("vocab_size", 10**9), ("latent_dim", 10**8)])

@@ -210,6 +210,18 @@ def test_the_rename_map_is_the_loaders_and_a_step_cr_does_not_write_is_refused(g
     assert any("5 steps; CR writes 4" in line for line in refusals(checkpoint))
 
 
+def test_the_commands_help_says_what_it_checks_and_what_each_argument_is(capsys):
+    with pytest.raises(SystemExit) as exit:
+        check_checkpoint.main(["--help"])
+    out = capsys.readouterr().out
+    assert exit.value.code == 0
+    assert "\nOne rule: a checkpoint passes when it is what CR writes.\n- Every file read from it" in out  # the module's doc, as written
+    for argument, help in (("checkpoint", "a checkpoint directory or a Hub repo id"),
+                           ("--resume", "check train_config.json as a resumed run reads it"),
+                           ("--tokenizer_name TOKENIZER_NAME", "the tokenizer you trust, where config.json names another than PaliGemma's")):  # fmt: skip
+        assert f" {argument} {help} " in " ".join(out.split()) + " ", argument
+
+
 @pytest.mark.parametrize(
     "name, edit, refusal",
     [(PRE, lambda v: v.update({"comment": "x"}), f"{PRE}: its fields or name are not what CR writes"),
@@ -219,13 +231,38 @@ def test_the_rename_map_is_the_loaders_and_a_step_cr_does_not_write_is_refused(g
      (PRE, lambda v: v["steps"][0]["config"].update({"rename_map": {"a": 1}}), "in ['rename_map']"),
      (PRE, lambda v: v["steps"][5]["config"].update({"chat_template": "x"}), "in ['chat_template']"),
      (PRE, lambda v: v["steps"][6]["config"].pop("float_dtype"), "in ['float_dtype']"),
-     (PRE, lambda v: v["steps"][6]["config"].update({"non_blocking": None}), "in ['non_blocking']")],
-    ids=["a field", "the name", "another state file", "a rename map that is not one", "a rename map to a number", "an extra key", "a key CR writes as None", "an extra key as None"],
+     (PRE, lambda v: v["steps"][6]["config"].update({"non_blocking": None}), "in ['non_blocking']"),
+     (PRE, lambda v: v.update({"steps": 5}), f"{PRE}: not a processor file (a dict with a 'steps' list)"),
+     (PRE, lambda v: v.update({"steps": None}), f"{PRE}: not a processor file (a dict with a 'steps' list)"),
+     (PRE, lambda v: v["steps"][3].update({"state_file": ".."}), f"{PRE}: 'state_file' is not a plain file name of the checkpoint"),
+     (PRE, lambda v: v["steps"][3].update({"state_file": "."}), f"{PRE}: 'state_file' is not a plain file name of the checkpoint"),
+     (PRE, lambda v: v["steps"][3].update({"state_file": ""}), f"{PRE}: 'state_file' is not a plain file name of the checkpoint")],
+    ids=["a field", "the name", "another state file", "a rename map that is not one", "a rename map to a number", "an extra key",
+         "a key CR writes as None", "an extra key as None", "steps a number", "steps None", "state file ..", "state file .", "state file empty"],
 )  # fmt: skip
 def test_a_processor_file_is_compared_field_by_field(genuine, tmp_path, name, edit, refusal):
     checkpoint = copy_of(genuine, tmp_path)
     edit_json(checkpoint, name, edit)
     assert any(refusal in line for line in refusals(checkpoint)), refusals(checkpoint)
+
+
+def test_a_processor_file_is_refused_for_each_of_its_state_files(genuine, tmp_path):
+    checkpoint = copy_of(genuine, tmp_path)
+    edit_json(checkpoint, PRE, lambda v: v["steps"][3].update({"state_file": "../x.safetensors"}))
+    edit_json(checkpoint, PRE, lambda v: v["steps"].insert(4, {"registry_name": "normalizer_processor", "state_file": "missing.safetensors"}))  # fmt: skip
+    edit_json(checkpoint, PRE, lambda v: v["steps"].insert(5, {"registry_name": "normalizer_processor", "state_file": POST_STATE}))  # fmt: skip
+    edit_statistics(checkpoint, files=(POST_STATE,), action__max=math.nan)
+    assert refusals(checkpoint)[:3] == [
+        f"{PRE}: 'state_file' is not a plain file name of the checkpoint",
+        f"{PRE}: missing.safetensors not found in the checkpoint directory {checkpoint}",
+        f"{POST_STATE}: 'action' max is not finite (as float32) at dims [0, 1]",
+    ], refusals(checkpoint)
+    with pytest.raises(ValueError) as error:
+        check_checkpoint.refuse_unsafe(checkpoint)
+    assert str(error.value).splitlines()[1:3] == [f"  {line}" for line in refusals(checkpoint)[:2]]
+    checkpoint = copy_of(genuine, tmp_path, "list")
+    (checkpoint / PRE).write_text("[]")
+    assert refusals(checkpoint) == [f"{PRE}: not a processor file (a dict with a 'steps' list)"]
 
 
 def test_first_line_reads_the_cause(tmp_path):
@@ -265,7 +302,9 @@ def test_a_lora_rank_is_a_positive_int_both_lora_matrices_hold(tmp_path):
     ]
     weights.write_bytes(b"garbage")
     assert check_checkpoint.rank_refusals(lora | {"r": 1}, str(tmp_path), {})[0].startswith("adapter_model.safetensors: Error while deserializing")  # fmt: skip
-    assert check_checkpoint.rank_refusals({"peft_type": "IA3", "r": 10**9}, str(tmp_path), {}) == []  # no rank to allocate
+    assert check_checkpoint.adapter_refusals({"peft_type": "IA3", "base_model_name_or_path": "someone/base"}, str(tmp_path), {}) == [
+        "adapter_config.json: 'peft_type' is 'IA3': CR trains and loads LoRA adapters only"
+    ]  # fmt: skip
 
 
 def test_the_size_check_counts_the_adapter(tmp_path):
@@ -324,7 +363,8 @@ def test_paligemmas_tokenizer_is_never_a_directory_of_the_working_directory(genu
     "field, value",
     [("compile_model", True), ("compile_mode", "default"), ("latent_codes_file", "codes.jsonl"),
      ("action_margin", 100.0), ("out_of_bound_actions", "count"),
-     ("rtc_config", {"enabled": True, "execution_horizon": 8})],  # lerobot-rollout --inference.type=rtc sets it
+     ("rtc_config", {"enabled": True, "execution_horizon": 8}),  # lerobot-rollout --inference.type=rtc sets it
+     ("pretrained_revision", "1" * 40)],  # LeRobot's CLIs load the checkpoint at this revision
 )  # fmt: skip
 def test_how_a_run_acts_is_the_command_lines_never_the_checkpoints(genuine, tmp_path, field, value):
     """compile_model in config.json took the server's first call from 0.1 s to 78.7 s."""
@@ -353,7 +393,8 @@ def run_layout(genuine, tmp_path, policy_fields=None, **train_fields):
     checkpoint = run / "checkpoints" / "000002" / "pretrained_model"
     shutil.copytree(genuine, checkpoint)
     (run / "checkpoints" / "000002" / "training_state").mkdir()
-    (run / "checkpoints" / "000002" / "training_state" / "training_step.json").write_text('{"step": 2}')
+    for name in ("optimizer_param_groups.json", "training_step.json"):
+        (run / "checkpoints" / "000002" / "training_state" / name).write_text("{}")
     policy = json.loads((checkpoint / "config.json").read_text()) | (policy_fields or {})
     train = {"policy": policy, "output_dir": str(run), "batch_size": 4, "num_workers": 0} | train_fields
     (checkpoint / "train_config.json").write_text(json.dumps(train))
@@ -388,32 +429,70 @@ def test_the_command_checks_a_run_as_resumed_with_resume(genuine, tmp_path, caps
 
 
 @pytest.mark.parametrize(
-    "edit, refusal",
-    [(lambda v: v.clear() or v.update({"steps": 1}), "train_config.json: not LeRobot's train config (a dict with a 'policy' dict)"),
-     (lambda v: v["policy"].pop("default_task"), "they differ in ['default_task']")],
-    ids=["no policy", "a field CR writes as None"],
+    "name, edit, refusal",
+    [("train_config.json", lambda v: v.clear() or v.update({"steps": 1}), "train_config.json: not LeRobot's train config (a dict with a 'policy' dict)"),
+     ("train_config.json", lambda v: v["policy"].pop("default_task"), "they differ in ['default_task']"),
+     ("config.json", lambda v: v.pop("default_task"), "they differ in ['default_task']"),
+     ("train_config.json", lambda v: v.update({"batch_size": 65537}), "train_config.json: 'batch_size' is not an int from 0 to 65536")],
+    ids=["no policy", "a field CR writes as None", "config.json lacks it", "batch_size"],
 )  # fmt: skip
-def test_a_train_config_is_compared_field_by_field(genuine, tmp_path, edit, refusal):
+def test_a_train_config_is_compared_field_by_field(genuine, tmp_path, name, edit, refusal):
     run, checkpoint = run_layout(genuine, tmp_path)
-    edit_json(checkpoint, "train_config.json", edit)
+    edit_json(checkpoint, name, edit)
     assert any(refusal in line for line in refusals(checkpoint, resuming=True)), refusals(checkpoint, resuming=True)
+
+
+def test_a_train_config_passes_at_its_limits_and_without_a_training_state(genuine, tmp_path):
+    run, checkpoint = run_layout(genuine, tmp_path, batch_size=65536, num_workers=256)
+    assert refusals(checkpoint, resuming=True) == []
+    shutil.rmtree(checkpoint.parent / "training_state")  # lerobot-train names what it lacks
+    assert refusals(checkpoint, resuming=True) == []
+
+
+def test_a_refusal_names_at_most_five_things_in_short(genuine, tmp_path):
+    """A file may hold a million keys and names of any length: a refusal stays one short line."""
+    run, checkpoint = run_layout(genuine, tmp_path)
+    edit_json(checkpoint, "config.json", lambda v: v.update({f"{i}" + "k" * 100: 0 for i in range(6)}))
+    os.symlink(genuine / "model.safetensors", checkpoint.parent / "training_state" / ("s" * 200))
+    lines = refusals(checkpoint, resuming=True)
+    assert f"train_config.json: its policy is not the checkpoint's config.json (they differ in {[f'{i}' + 'k' * 39 for i in range(5)]})" in lines  # fmt: skip
+    assert f"training_state/{'s' * 80}: not a regular file (a link, FIFO or device): the resumed run would read it" in lines  # fmt: skip
+    lora = {"peft_type": "LORA", "base_model_name_or_path": "someone/base", "r": 1}
+    save_file({f"{r}.lora_A.weight": torch.zeros(r, 4) for r in range(1, 8)}, tmp_path / "adapter_model.safetensors")
+    assert check_checkpoint.rank_refusals(lora, str(tmp_path), {}) == [
+        "adapter_config.json: 'r' is 1; adapter_model.safetensors holds LoRA weights of rank [1, 2, 3, 4, 5]"
+    ]
+    assert check_checkpoint.peft_refusals(lora | {"peft_type": "X" * 100}) == [f"adapter_config.json: 'peft_type' is {'X' * 40!r}: CR trains and loads LoRA adapters only"]  # fmt: skip
+    checkpoint = copy_of(genuine, tmp_path)
+    edit_json(checkpoint, PRE, lambda v: v["steps"][6]["config"].update({f"{i}" + "k" * 100: 0 for i in range(6)}))
+    tensors = load_file(checkpoint / POST_STATE) | {"action." + "q" * 100: torch.zeros(2)}
+    save_file(tensors, checkpoint / POST_STATE)
+    lines = refusals(checkpoint)
+    assert f"{POST_STATE}: {'action.' + 'q' * 73!r} is not a statistic LeRobot computes ({', '.join(check_checkpoint.STATISTICS)})" in lines, lines  # fmt: skip
+    edit_statistics(checkpoint, files=(POST_STATE,), drop=("action." + "q" * 100,))
+    assert any(line.endswith(f"'config' differs from what CR writes for config.json in {[f'{i}' + 'k' * 39 for i in range(5)]}") for line in refusals(checkpoint)), refusals(checkpoint)  # fmt: skip
 
 
 def test_an_adapter_names_modules_by_plain_names_of_at_most_200_characters(tmp_path):
     def adapter(targets) -> dict:
         return {"peft_type": "LORA", "base_model_name_or_path": "someone/base", "target_modules": targets}
 
-    assert check_checkpoint.adapter_refusals(adapter(["q_proj", "x" * 200]), str(tmp_path)) == []
+    assert check_checkpoint.adapter_refusals(adapter(["q", "q_proj.base", "x" * 200]), str(tmp_path), {}) == []
     for targets in (["x" * 201], [""], ["q_proj|v_proj"]):
-        assert check_checkpoint.adapter_refusals(adapter(targets), str(tmp_path)), targets
+        assert check_checkpoint.adapter_refusals(adapter(targets), str(tmp_path), {}), targets
     for base in (None, 5, ""):
-        assert check_checkpoint.adapter_refusals(adapter(["q_proj"]) | {"base_model_name_or_path": base}, str(tmp_path)) == [
+        assert check_checkpoint.adapter_refusals(adapter(["q_proj"]) | {"base_model_name_or_path": base}, str(tmp_path), {}) == [
             "adapter_config.json: 'base_model_name_or_path' names no base"
         ]  # fmt: skip
-    assert check_checkpoint.adapter_refusals([], str(tmp_path)) == ["adapter_config.json: 'base_model_name_or_path' names no base"]  # fmt: skip
+    assert check_checkpoint.adapter_refusals([], str(tmp_path), {}) == ["adapter_config.json: 'base_model_name_or_path' names no base"]  # fmt: skip
     for itself in ("someone/cr-policy/", "someone/cr-policy"):  # a Hub id, with or without the slash
-        refused = check_checkpoint.adapter_refusals(adapter(["q_proj"]) | {"base_model_name_or_path": itself}, "someone/cr-policy")  # fmt: skip
+        refused = check_checkpoint.adapter_refusals(adapter(["q_proj"]) | {"base_model_name_or_path": itself}, "someone/cr-policy", {})  # fmt: skip
         assert refused == ["adapter_config.json: 'base_model_name_or_path' names the checkpoint itself"]
+    for a, b, same in (("someone/cr", "someone/cr/", True), ("someone/cr/", "someone/cr", True),
+                       ("someone/crX", "someone/cr", False), ("someone/cr", "someone/crX", False)):  # fmt: skip
+        assert check_checkpoint.same_checkpoint(a, b) == same, (a, b)
+    (tmp_path / "cr").mkdir()
+    assert check_checkpoint.same_checkpoint(str(tmp_path / "cr"), f"{tmp_path}/./cr/")
 
 
 def test_a_resumed_run_writes_only_into_the_run_that_holds_it(genuine, tmp_path, monkeypatch):
@@ -421,6 +500,7 @@ def test_a_resumed_run_writes_only_into_the_run_that_holds_it(genuine, tmp_path,
     elsewhere = tmp_path / "elsewhere"
     run, checkpoint = run_layout(genuine, tmp_path, output_dir=str(elsewhere))
     assert refusals(checkpoint) == []  # evaluated, its output_dir is never used
+    check_checkpoint.refuse_unsafe(checkpoint)  # as the policy server checks it
     assert any(f"'output_dir' is not {run}" in line for line in refusals(checkpoint, resuming=True))
     monkeypatch.setattr(sys, "argv", ["lerobot-train", "--resume=true", f"--config_path={checkpoint}/train_config.json"])  # fmt: skip
     with pytest.raises(ValueError, match="'output_dir' is not"):
@@ -486,7 +566,7 @@ def edit_meta(root, name, edit) -> None:
     "name, edit, line",
     [("stats.json", lambda v: v["action"].update({"min": [float("nan")] * len(v["action"]["min"])}), "! meta/stats.json: 'action' min is not finite (as float32) at dims [0, 1]"),
      ("stats.json", lambda v: v["action"].update({"q01": [1e9] * len(v["action"]["q01"])}), "! meta/stats.json: 'action' q01 exceeds q99"),
-     ("stats.json", lambda v: v["observation.state"].update({"max": [1.0] * 7}), "! meta/stats.json: 'observation.state' max has 7 values"),
+     ("stats.json", lambda v: v["observation.state"].update({"max": [1.0] * 7}), "! meta/stats.json: 'observation.state' max has shape (7,); the feature has 2 dims"),
      ("info.json", lambda v: v["features"]["action"].update({"shape": "two"}), "! meta/info.json: feature 'action' 'shape' is not a list of positive ints"),
      ("info.json", lambda v: v["features"]["action"].update({"names": 3}), "! meta/info.json: feature 'action' 'names' is not a list"),
      ("info.json", lambda v: v.update({"fps": "fast"}), "! local/cr_tiny_reach: its meta/ files cannot be read (TypeError"),
@@ -525,7 +605,7 @@ def test_crs_processors_refuse_statistics_that_are_not_finite_naming_the_key():
 
 
 # ---------------------------------------------------------------- the bound goes with the policy
-def test_a_loaded_policy_refuses_a_chunk_outside_its_bound_or_counts_it(tmp_path, caplog):
+def test_a_loaded_policy_refuses_a_chunk_outside_its_bound_or_counts_it(tmp_path, caplog, monkeypatch):
     """An action projection biased by 1e3 (the range is ±10): `select_action` raises, so no caller
     (lerobot-eval, lerobot-rollout sync or RTC, the server) gets it; with "count" it passes, counted."""
     checkpoint = tmp_path / "biased"
@@ -540,9 +620,9 @@ def test_a_loaded_policy_refuses_a_chunk_outside_its_bound_or_counts_it(tmp_path
     with pytest.raises(ActionOutOfBound, match=f"^{re.escape(refused)}$"):
         policy.select_action(batch)
     assert len(policy._action_queue) == 0
-    config = CRConfig.from_pretrained(checkpoint)
-    config.out_of_bound_actions = "count"
-    policy = CRPolicy.from_pretrained(checkpoint, config=config)
+    monkeypatch.setattr(sys, "argv", ["lerobot-eval", f"--policy.path={checkpoint}", "--policy.out_of_bound_actions=count"])  # fmt: skip
+    config = CRConfig.from_pretrained(checkpoint, cli_overrides=["--out_of_bound_actions=count"])
+    policy = CRPolicy.from_pretrained(checkpoint, config=config)  # as lerobot-eval makes it
     with caplog.at_level(logging.WARNING):
         policy.select_action(batch)
         policy.reset()
@@ -599,19 +679,37 @@ def test_the_bound_of_a_checkpoint_names_its_file(tmp_path):
         ActionBound.of_checkpoint(checkpoint, 0.1)
 
 
+def hub_cache(checkpoint, cache, absent=(), revision="1" * 40) -> dict:
+    """`checkpoint` as a commit (`revision`, then the repo's main) of the Hub repo someone/cr-policy
+    in the Hub cache `cache`, the files `absent` recorded as missing: the hub kwargs of a command
+    line that names the cache and the revision."""
+    repo = cache / "models--someone--cr-policy"
+    shutil.copytree(checkpoint, repo / "snapshots" / revision)
+    (repo / "refs").mkdir(exist_ok=True)
+    (repo / "refs" / "main").write_text(revision)
+    (repo / ".no_exist" / revision).mkdir(parents=True)
+    for name in absent:
+        (repo / ".no_exist" / revision / name).touch()
+    return {"cache_dir": str(cache), "revision": revision, "local_files_only": True}
+
+
 def test_a_hub_checkpoint_holds_its_bound(tmp_path):
     """A repo in a Hub cache of the command line's (--policy.pretrained_revision, a cache_dir)."""
     save_checkpoint(tmp_path / "checkpoint")
-    revision = "1" * 40
-    repo = tmp_path / "cache" / "models--someone--cr-policy"
-    shutil.copytree(tmp_path / "checkpoint", repo / "snapshots" / revision)
-    (repo / "refs").mkdir()
-    (repo / "refs" / "main").write_text(revision)
-    (repo / ".no_exist" / revision).mkdir(parents=True)
-    for name in ("adapter_config.json", "teacher.safetensors", "train_config.json"):
-        (repo / ".no_exist" / revision / name).touch()
-    policy = CRPolicy.from_pretrained("someone/cr-policy", cache_dir=str(tmp_path / "cache"), revision=revision, local_files_only=True)  # fmt: skip
+    absent = ("adapter_config.json", "teacher.safetensors", "train_config.json")
+    policy = CRPolicy.from_pretrained("someone/cr-policy", **hub_cache(tmp_path / "checkpoint", tmp_path / "cache", absent))  # fmt: skip
     assert policy.action_bound.high.tolist() == [12.0, 12.0]
+
+
+def test_a_hub_adapters_rank_is_read_from_the_command_lines_hub_cache(tmp_path):
+    (tmp_path / "lora").mkdir()
+    save_file({"a.lora_A.weight": torch.zeros(4, 8), "a.lora_B.weight": torch.zeros(8, 4)}, tmp_path / "lora" / "adapter_model.safetensors")  # fmt: skip
+    hub_kwargs = hub_cache(tmp_path / "lora", tmp_path / "cache")
+    lora = {"peft_type": "LORA", "base_model_name_or_path": "someone/base", "target_modules": ["a"]}
+    assert check_checkpoint.adapter_refusals(lora | {"r": 4}, "someone/cr-policy", hub_kwargs) == []
+    assert check_checkpoint.adapter_refusals(lora | {"r": 5}, "someone/cr-policy", hub_kwargs) == [
+        "adapter_config.json: 'r' is 5; adapter_model.safetensors holds LoRA weights of rank [4]"
+    ]
 
 
 def test_the_bound_measures_a_relative_action_as_its_statistics_do(tmp_path):
@@ -687,3 +785,121 @@ def test_a_checkpoint_without_a_postprocessor_says_it_has_no_bound(tmp_path, cap
     assert policy.action_bound is None and "acts without a bound" in caplog.text
     with pytest.raises(Exception, match=POST):
         CRPolicyServer(CRPolicyServerConfig(policy_path=str(checkpoint)))
+
+
+# ---------------------------------------------------------------- 9. what the third attacker found
+def test_a_run_time_choice_of_a_config_json_cr_did_not_check_is_refused(tmp_path, monkeypatch):
+    """LeRobot's CLIs read a Hub repo's config.json at its main revision, then load the checkpoint
+    at that file's own `pretrained_revision`: CR checked a genuine older commit and the policy ran
+    with main's margin of 100 (a bound of +-2010 for data in +-10), counting, writing latent codes
+    outside the checkpoint."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    save_checkpoint(tmp_path / "checkpoint")
+    absent = ("adapter_config.json", "teacher.safetensors", "train_config.json")
+    old = hub_cache(tmp_path / "checkpoint", tmp_path / "cache", absent)
+    main = hub_cache(tmp_path / "checkpoint", tmp_path / "cache", absent, revision="2" * 40)
+    attack = {"pretrained_revision": old["revision"], "action_margin": 100.0, "out_of_bound_actions": "count",
+              "latent_codes_file": str(tmp_path / "outside" / "codes.jsonl")}  # fmt: skip
+    edit_json(tmp_path / "cache" / "models--someone--cr-policy" / "snapshots" / main["revision"], "config.json", lambda v: v.update(attack))  # fmt: skip
+    hub = {k: v for k, v in main.items() if k != "revision"}
+    monkeypatch.setattr(sys, "argv", ["lerobot-rollout", "--policy.path=someone/cr-policy"])
+    config = PreTrainedConfig.from_pretrained("someone/cr-policy", **hub)  # as lerobot-rollout and lerobot-eval do
+    with pytest.raises(ValueError, match="the command line does not name") as error:
+        CRPolicy.from_pretrained("someone/cr-policy", config=config, revision=config.pretrained_revision, **hub)
+    assert all(f"policy.{field}" in str(error.value) for field in attack), str(error.value)
+    assert not (tmp_path / "outside").exists()
+    named = [f"--policy.{field}={value}" for field, value in attack.items()]
+    monkeypatch.setattr(sys, "argv", ["lerobot-rollout", "--policy.path=someone/cr-policy", *named])
+    policy = CRPolicy.from_pretrained("someone/cr-policy", config=config, revision=config.pretrained_revision, **hub)
+    assert policy.config.action_margin == 100.0  # the command line's own choice
+
+
+def test_only_lora_adapters_load_and_the_size_check_counts_buffers(tmp_path):
+    """A RandLoRA config (r = 10^6, its projections non-persistent buffers, so not in the state
+    dict the size check counted) passed every check and took over 3 GB at load."""
+    pytest.importorskip("peft")
+    from peft import RandLoraConfig
+
+    checkpoint = tmp_path / "lora"
+    save_checkpoint(checkpoint, adapter=True)
+    edit_json(checkpoint, "adapter_config.json", lambda v: v.update({"peft_type": "RANDLORA"}))
+    refused_everywhere(checkpoint, "adapter_config.json: 'peft_type' is 'RANDLORA': CR trains and loads LoRA adapters only")  # fmt: skip
+    config = CRConfig.from_pretrained(checkpoint)
+    files = [str(tmp_path / "base" / "model.safetensors")]
+    randlora = RandLoraConfig(r=1_000_000, save_projection=False, target_modules=["action_in_proj"])
+    with pytest.raises(ValueError, match="does not belong to these weights"):
+        checkpoints.refuse_oversized(CRPolicy, config, {}, files, randlora)
+
+
+def test_a_resumed_run_adds_no_adapter_its_checkpoint_does_not_hold(genuine, tmp_path):
+    """A `peft` section in a resumed run's train_config.json (r = 4 x 10^6) injected an adapter
+    past every check: 3.4 GB."""
+    peft = {"method_type": "LORA", "r": 4_000_000, "target_modules": ["action_in_proj"]}
+    run, checkpoint = run_layout(genuine, tmp_path, peft=peft)
+    assert "train_config.json: 'peft' adds an adapter the checkpoint does not hold: a resumed run trains what it saved" in refusals(checkpoint, resuming=True)  # fmt: skip
+    run, checkpoint = run_layout(genuine, tmp_path / "none", peft=None)
+    assert refusals(checkpoint, resuming=True) == []
+
+
+def test_a_refusal_of_any_text_prints(genuine, tmp_path, capsys):
+    """A lone surrogate in a state file's name made the command's print raise UnicodeEncodeError."""
+    checkpoint = copy_of(genuine, tmp_path)
+    (checkpoint / POST).write_text((checkpoint / POST).read_text().replace(POST_STATE, "\\ud800.safetensors"))
+    assert check_checkpoint.main([str(checkpoint)]) == 1
+    assert "\\ud800.safetensors not found" in capsys.readouterr().out
+
+
+def test_processor_files_are_not_said_to_pass_unless_compared(genuine, tmp_path, capsys):
+    checkpoint = copy_of(genuine, tmp_path)
+    edit_json(checkpoint, "config.json", lambda v: v.update({"chunk_size": "many"}))
+    assert check_checkpoint.main([str(checkpoint)]) == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert "passes: it is what CR writes" not in "\n".join(lines)
+    assert f"  {PRE}: not compared: config.json, which says what it must be, is refused" in lines
+
+
+@pytest.mark.parametrize(
+    "name, edit, line",
+    [("stats.json", lambda v: v["action"].update({"min": [[-1.0] * 2] * 2, "max": [[1.0] * 2] * 2}), "! meta/stats.json: 'action' min has shape (2, 2); the feature has 2 dims"),
+     ("info.json", lambda v: v["features"]["action"].update({"names": [1, 2]}), "! meta/info.json: feature 'action' 'names' is not a list or a dict of lists of strings"),
+     ("info.json", lambda v: v["features"]["observation.state"].update({"names": {"axes": [1, 2]}}), "! meta/info.json: feature 'observation.state' 'names' is not a list or a dict of lists of strings")],
+    ids=["2-D statistics", "int names", "int names in a dict"],
+)  # fmt: skip
+def test_check_dataset_names_statistics_and_names_of_the_wrong_form(dataset, capsys, name, edit, line):
+    test_check_dataset_names_each_malformed_field_in_one_line(dataset, capsys, name, edit, line)
+
+
+def test_check_dataset_refuses_a_meta_directory_that_is_a_link(dataset, capsys):
+    from lerobot_policy_cr.check_dataset import main
+
+    repo_id, root = dataset
+    shutil.move(root / "meta", root.parent / "elsewhere")
+    os.symlink(root.parent / "elsewhere", root / "meta")
+    assert main([repo_id, "--root", str(root)]) == 1
+    assert capsys.readouterr().err.splitlines() == ["! meta is a symlink: a dataset's meta/ is a directory inside it"]
+
+
+@pytest.mark.parametrize("kind", ["fifo", "link to a device"])
+@pytest.mark.parametrize("name", ["info.json", "stats.json"])
+def test_check_dataset_reads_only_regular_meta_files(dataset, capsys, name, kind):
+    """A FIFO meta/info.json blocked check_dataset; meta/stats.json linked to /dev/zero took 3.5 GB."""
+    from lerobot_policy_cr.check_dataset import main
+
+    repo_id, root = dataset
+    (root / "meta" / name).unlink()
+    if kind == "fifo":
+        os.mkfifo(root / "meta" / name)
+    else:
+        os.symlink("/dev/zero", root / "meta" / name)
+    outcome = {}
+    checker = threading.Thread(target=lambda: outcome.update(code=main([repo_id, "--root", str(root)])), daemon=True)
+    checker.start()
+    checker.join(timeout=60)
+    if checker.is_alive():  # unblock it: open the FIFO for writing
+        with open(root / "meta" / name, "w"):
+            pass
+        pytest.fail(f"check_dataset on a dataset whose meta/{name} is a {kind} blocked")
+    assert outcome["code"] == 1
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"! meta/{name} is {'a FIFO' if kind == 'fifo' else 'a symlink'}: a dataset's meta/ files are regular files inside it"]  # fmt: skip

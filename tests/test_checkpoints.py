@@ -9,7 +9,7 @@ from safetensors.torch import load_file, save_file
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.policies.pi05.modeling_pi05 import PI05Pytorch
 
-from lerobot_policy_cr import CRConfig, checkpoints
+from lerobot_policy_cr import CRConfig, check_checkpoint, checkpoints
 from lerobot_policy_cr.checkpoints import CR_ONLY_KEYS, load_student_state
 from lerobot_policy_cr.modeling_cr import CRModel, CRPolicy
 from tiny import tiny_batch, tiny_config, train_steps
@@ -53,7 +53,9 @@ def test_inference_artefact_without_teacher_loads_and_teacher_starts_as_student(
 
 
 def pi05_format_checkpoint(directory, policy):
-    """What a π0.5 checkpoint holds: the backbone and projections under `model.`, nothing of CR."""
+    """What a π0.5 checkpoint holds: its config.json and the backbone and projections under
+    `model.`, nothing of CR."""
+    PI05Config(chunk_size=policy.config.chunk_size, n_action_steps=policy.config.n_action_steps)._save_pretrained(directory)  # fmt: skip
     state = {
         k: v
         for k, v in policy.state_dict().items()
@@ -66,6 +68,7 @@ def pi05_format_checkpoint(directory, policy):
 def test_pi05_checkpoint_warm_starts_student_and_teacher_strictly(tmp_path, caplog):
     source = trained_policy()
     state = pi05_format_checkpoint(tmp_path, source)
+    assert check_checkpoint.report(tmp_path) == {"config.json": []}  # decoded as PI05Config
     torch.manual_seed(5)
     fresh = CRPolicy(source.config)
     torch.manual_seed(5)
@@ -140,6 +143,7 @@ def test_corrupted_checkpoint_key_lists_fail(tmp_path, corruption):
     else:
         state["model.extra_head.weight"] = torch.zeros(2)
     save_torch_state_dict(state, tmp_path)
+    source.config._save_pretrained(tmp_path)
     with pytest.raises(KeyError, match="missing|Unexpected"):
         CRPolicy.from_pretrained(tmp_path, config=source.config)
 
@@ -152,6 +156,7 @@ def test_cr_checkpoint_missing_a_cr_key_fails(tmp_path):
         if not k.startswith(("teacher.", "model.thoughts.encoder."))
     }
     save_torch_state_dict(state, tmp_path)
+    source.config._save_pretrained(tmp_path)
     with pytest.raises(KeyError, match="thoughts.encoder"):
         CRPolicy.from_pretrained(tmp_path, config=source.config)
 
