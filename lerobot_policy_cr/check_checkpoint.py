@@ -33,7 +33,7 @@ One rule: a checkpoint passes when it is what CR writes.
   is the run that holds the checkpoint, and it adds no adapter the checkpoint does not hold.
 - A config handed to the policy with the checkpoint (LeRobot's CLIs read config.json at the Hub's
   main revision and load the checkpoint at `pretrained_revision`) sets no run-time field the
-  command line does not name (`handed_config_refusals`).
+  command line does not name, itself or by a config file (`handed_config_refusals`).
 Safetensors files hold tensors only; a config that would build a network (adapter included) over
 twice the size of its weights is refused before it is built (`checkpoints.refuse_oversized`).
 """
@@ -127,17 +127,22 @@ def decode_config(value, name: str = CONFIG_FILE):
     return config, refusals
 
 
-def handed_config_refusals(config) -> list[str]:
+def handed_config_refusals(config, args: list[str] | None = None) -> list[str]:
     """A config handed to the policy with its checkpoint (`CRPolicy.from_pretrained(config=...)`, as
-    LeRobot's CLIs do) sets a run-time field only where the command line names it: those CLIs read
-    a Hub repo's config.json at its main revision and load (and CR checks) the checkpoint at
+    LeRobot's CLIs do) sets a run-time field only where the command line `args` (default
+    sys.argv's) names it, or names a config file of its own (`--config_path`): those CLIs read a
+    Hub repo's config.json at its main revision and load (and CR checks) the checkpoint at
     `pretrained_revision`, so any other value may come from a config.json CR never checked."""
+    args = sys.argv[1:] if args is None else args
+    named = {arg.split("=")[0].removeprefix("--policy.").split(".")[0] for arg in args if arg.startswith("--policy.")}
+    if parser.parse_arg("config_path", args) is not None:
+        return []
     defaults = type(config)()
     return [
         f"policy.{field} is {repr(getattr(config, field))[:100]}, but the command line does not name it: how a run "
         f"acts is the command line's (--policy.{field}=...), never a checkpoint's config.json"
         for field in RUN_TIME_FIELDS
-        if getattr(config, field) != getattr(defaults, field) and parser.parse_arg(f"policy.{field}") is None
+        if getattr(config, field) != getattr(defaults, field) and field not in named
     ]
 
 

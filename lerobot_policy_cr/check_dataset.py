@@ -11,6 +11,7 @@ dataset's stats (π0.5's processors of a `lerobot/pi05_base` warm start included
 """
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -59,8 +60,8 @@ def meta_refusals(meta: LeRobotDatasetMetadata) -> list[str]:
     for key in (OBS_STATE, ACTION):
         if key not in features:
             refusals.append(f"meta/info.json: no {key!r} feature: CR needs one")
-    if not (isinstance(meta.fps, int | float) and not isinstance(meta.fps, bool) and meta.fps > 0):
-        refusals.append("meta/info.json: 'fps' is not a positive number")
+    if not (isinstance(meta.fps, int | float) and not isinstance(meta.fps, bool) and 0 < meta.fps < math.inf):
+        refusals.append("meta/info.json: 'fps' is not a positive finite number")
     stats = meta.stats or {}
     if not isinstance(stats, dict):
         return refusals + ["meta/stats.json: not a dict of statistics"]

@@ -815,6 +815,18 @@ def test_a_run_time_choice_of_a_config_json_cr_did_not_check_is_refused(tmp_path
     assert policy.config.action_margin == 100.0  # the command line's own choice
 
 
+def test_the_command_line_names_a_run_time_field_by_itself_a_sub_field_or_a_config_file():
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+    config = tiny_config(action_margin=0.5, rtc_config=RTCConfig(enabled=True))
+    assert [line.split(" is ")[0] for line in check_checkpoint.handed_config_refusals(config, [])] == ["policy.action_margin", "policy.rtc_config"]  # fmt: skip
+    named = ["--policy.action_margin", "0.5", "--policy.rtc_config.enabled=true"]
+    assert check_checkpoint.handed_config_refusals(config, named) == []
+    assert check_checkpoint.handed_config_refusals(config, ["--config_path=train.json"]) == []  # the user's own file
+    assert check_checkpoint.handed_config_refusals(config, ["--policy.action_margins=0.5", "--policy.rtc=1"]) != []
+    assert check_checkpoint.handed_config_refusals(tiny_config(), []) == []
+
+
 def test_only_lora_adapters_load_and_the_size_check_counts_buffers(tmp_path):
     """A RandLoRA config (r = 10^6, its projections non-persistent buffers, so not in the state
     dict the size check counted) passed every check and took over 3 GB at load."""
@@ -863,8 +875,9 @@ def test_processor_files_are_not_said_to_pass_unless_compared(genuine, tmp_path,
     "name, edit, line",
     [("stats.json", lambda v: v["action"].update({"min": [[-1.0] * 2] * 2, "max": [[1.0] * 2] * 2}), "! meta/stats.json: 'action' min has shape (2, 2); the feature has 2 dims"),
      ("info.json", lambda v: v["features"]["action"].update({"names": [1, 2]}), "! meta/info.json: feature 'action' 'names' is not a list or a dict of lists of strings"),
-     ("info.json", lambda v: v["features"]["observation.state"].update({"names": {"axes": [1, 2]}}), "! meta/info.json: feature 'observation.state' 'names' is not a list or a dict of lists of strings")],
-    ids=["2-D statistics", "int names", "int names in a dict"],
+     ("info.json", lambda v: v["features"]["observation.state"].update({"names": {"axes": [1, 2]}}), "! meta/info.json: feature 'observation.state' 'names' is not a list or a dict of lists of strings"),
+     ("info.json", lambda v: v.update({"fps": float("inf")}), "! meta/info.json: 'fps' is not a positive finite number")],
+    ids=["2-D statistics", "int names", "int names in a dict", "fps infinite"],
 )  # fmt: skip
 def test_check_dataset_names_statistics_and_names_of_the_wrong_form(dataset, capsys, name, edit, line):
     test_check_dataset_names_each_malformed_field_in_one_line(dataset, capsys, name, edit, line)

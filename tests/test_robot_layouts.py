@@ -7,7 +7,6 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 
 from lerobot_policy_cr.check_dataset import describe
-from lerobot_policy_cr.configuration_cr import CRConfig
 from lerobot_policy_cr.modeling_cr import CRPolicy
 from tiny import run_cli, tiny_train_flags
 
@@ -34,9 +33,8 @@ def test_lerobot_train_and_inference_on_the_robot_layouts(layout, stride, action
     assert len(losses) == 2 and all(0 < v < 100 for v in losses), losses  # finite, no eps-divided dims
 
     checkpoint = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
-    config = CRConfig.from_pretrained(checkpoint)
-    config.out_of_bound_actions = "count"  # trained 2 steps: far outside its data's actions
-    policy = CRPolicy.from_pretrained(checkpoint, config=config)
+    policy = CRPolicy.from_pretrained(checkpoint)
+    policy.config.out_of_bound_actions = "count"  # trained 2 steps: far outside its data's actions
     preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     frame = LeRobotDataset(dataset.repo_id, root=dataset.root)[0]
     batch = {k: v for k, v in frame.items() if k.startswith("observation.")} | {"task": [frame["task"]]}
