@@ -153,16 +153,24 @@ def model_fields(value: dict) -> dict:
 
 
 # ------------------------------------------------------------------------------ processors
-def expected_processors(config, statistics: dict) -> dict[str, tuple[dict, dict]]:
-    """{file: (its JSON, {state file: {key: shape}})} as the processor factory writes them for
-    `config` and `statistics`: CR's, or π0.5's for a π0.5 checkpoint (a warm start's base)."""
+def processor_factory(config):
+    """The factory whose processors a checkpoint of `config` holds: CR's, or π0.5's for a π0.5
+    checkpoint (a warm start's base)."""
     if config.type == "pi05":
-        from lerobot.policies.pi05.processor_pi05 import make_pi05_pre_post_processors as factory
-    else:
-        from .processor_cr import make_cr_pre_post_processors as factory
+        from lerobot.policies.pi05.processor_pi05 import make_pi05_pre_post_processors
+
+        return make_pi05_pre_post_processors
+    from .processor_cr import make_cr_pre_post_processors
+
+    return make_cr_pre_post_processors
+
+
+def expected_processors(config, statistics: dict) -> dict[str, tuple[dict, dict]]:
+    """{file: (its JSON, {state file: {key: shape}})} as `processor_factory` writes them for
+    `config` and `statistics`."""
     expected = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for pipeline in factory(config, statistics):
+        for pipeline in processor_factory(config)(config, statistics):
             pipeline.save_pretrained(tmp)
         for name in PROCESSOR_FILES:
             written = json.loads((Path(tmp) / name).read_text())
@@ -278,8 +286,9 @@ def processor_report(name_or_path, hub_kwargs: dict, config, files: dict) -> dic
         statistics = next((unflatten(t) for t in tensors_of.values()), None)
     try:
         expected = expected_processors(config, statistics)
-    except Exception as error:  # π0.5's factory downloads its tokenizer
-        return {name: [f"{name}: cannot build the processors CR would write to compare ({first_line(error)})"] for name in results}  # fmt: skip
+    except Exception as error:  # π0.5's factory downloads PaliGemma's tokenizer
+        factory = processor_factory(config).__name__
+        return {name: [f"{name}: cannot build what {factory} writes for config.json, to compare ({first_line(error)})"] for name in results}  # fmt: skip
     for name in results:
         written, shapes = expected[name]
         results[name] += step_refusals(files[name], written, name)

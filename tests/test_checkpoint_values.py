@@ -171,6 +171,17 @@ def test_statistics_have_the_shapes_of_the_features_config_json_declares(genuine
     assert f"{PRE_STATE}: its keys or shapes are not those CR writes with the checkpoint's statistics" in refusals(edited)
 
 
+def test_a_statistics_file_of_1_mib_is_read_and_one_past_it_is_not(tmp_path):
+    path, elements = tmp_path / "stats.safetensors", (1 << 18) - 32
+    save_file({"action.min": torch.zeros(elements)}, path)
+    elements -= (path.stat().st_size - (1 << 20)) // 4
+    save_file({"action.min": torch.zeros(elements)}, path)
+    assert path.stat().st_size == 1 << 20
+    assert check_checkpoint.read_statistics(str(path), "stats.safetensors")[1] is None
+    save_file({"action.min": torch.zeros(elements + 2)}, path)
+    assert check_checkpoint.read_statistics(str(path), "stats.safetensors") == (None, "stats.safetensors: over 1048576 bytes: CR's statistics are a few KB")  # fmt: skip
+
+
 def test_files_past_their_size_or_format_are_refused_by_name(genuine, tmp_path):
     """JSON and statistics files are read only up to 1 MiB, and only as what they claim to be."""
     cap = check_checkpoint.MAX_FILE_BYTES
@@ -252,7 +263,7 @@ def test_a_processor_file_is_refused_for_each_of_its_state_files(genuine, tmp_pa
     edit_json(checkpoint, PRE, lambda v: v["steps"].insert(4, {"registry_name": "normalizer_processor", "state_file": "missing.safetensors"}))  # fmt: skip
     edit_json(checkpoint, PRE, lambda v: v["steps"].insert(5, {"registry_name": "normalizer_processor", "state_file": POST_STATE}))  # fmt: skip
     edit_statistics(checkpoint, files=(POST_STATE,), action__max=math.nan)
-    assert refusals(checkpoint)[:3] == [
+    assert check_checkpoint.report(checkpoint)[PRE][:3] == [
         f"{PRE}: 'state_file' is not a plain file name of the checkpoint",
         f"{PRE}: missing.safetensors not found in the checkpoint directory {checkpoint}",
         f"{POST_STATE}: 'action' max is not finite (as float32) at dims [0, 1]",
@@ -263,6 +274,17 @@ def test_a_processor_file_is_refused_for_each_of_its_state_files(genuine, tmp_pa
     checkpoint = copy_of(genuine, tmp_path, "list")
     (checkpoint / PRE).write_text("[]")
     assert refusals(checkpoint) == [f"{PRE}: not a processor file (a dict with a 'steps' list)"]
+
+
+def test_a_pi05_bases_processors_are_compared_with_pi05s_factory(genuine, tmp_path):
+    """Which needs PaliGemma's tokenizer: offline, the checker says what it could not build."""
+    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+
+    checkpoint = copy_of(genuine, tmp_path)
+    cr = CRConfig.from_pretrained(checkpoint)
+    PI05Config(input_features=cr.input_features, output_features=cr.output_features, chunk_size=16, n_action_steps=8)._save_pretrained(checkpoint)  # fmt: skip
+    assert check_checkpoint.report(checkpoint)["config.json"] == []
+    assert check_checkpoint.report(checkpoint)[PRE][0].startswith(f"{PRE}: cannot build what make_pi05_pre_post_processors writes for config.json, to compare (")  # fmt: skip
 
 
 def test_first_line_reads_the_cause(tmp_path):
@@ -825,6 +847,10 @@ def test_the_command_line_names_a_run_time_field_by_itself_a_sub_field_or_a_conf
     assert check_checkpoint.handed_config_refusals(config, ["--config_path=train.json"]) == []  # the user's own file
     assert check_checkpoint.handed_config_refusals(config, ["--policy.action_margins=0.5", "--policy.rtc=1"]) != []
     assert check_checkpoint.handed_config_refusals(tiny_config(), []) == []
+    assert check_checkpoint.handed_config_refusals(tiny_config(latent_codes_file="c" * 200), []) == [
+        f"policy.latent_codes_file is '{'c' * 99}, but the command line does not name it: how a run acts is the "
+        "command line's (--policy.latent_codes_file=...), never a checkpoint's config.json"
+    ]
 
 
 def test_only_lora_adapters_load_and_the_size_check_counts_buffers(tmp_path):
