@@ -274,6 +274,14 @@ def test_a_processor_file_is_refused_for_each_of_its_state_files(genuine, tmp_pa
     checkpoint = copy_of(genuine, tmp_path, "list")
     (checkpoint / PRE).write_text("[]")
     assert refusals(checkpoint) == [f"{PRE}: not a processor file (a dict with a 'steps' list)"]
+    checkpoint = copy_of(genuine, tmp_path, "unreadable")
+    (checkpoint / "a.safetensors").write_bytes(b"junk")
+    edit_json(checkpoint, PRE, lambda v: v["steps"][3].update({"state_file": "a.safetensors"}))
+    edit_json(checkpoint, PRE, lambda v: v["steps"].insert(4, {"registry_name": "normalizer_processor", "state_file": "model.safetensors"}))  # fmt: skip
+    assert check_checkpoint.report(checkpoint)[PRE][:2] == [
+        "a.safetensors: not a safetensors file (SafetensorError)",
+        f"model.safetensors: over {1 << 20} bytes: CR's statistics are a few KB",  # the tiny model's 1.9 MB
+    ]
 
 
 def test_a_pi05_bases_processors_are_compared_with_pi05s_factory(genuine, tmp_path):
@@ -378,6 +386,13 @@ def test_paligemmas_tokenizer_is_never_a_directory_of_the_working_directory(genu
     (tmp_path / PALIGEMMA_TOKENIZER).mkdir(parents=True)
     monkeypatch.chdir(tmp_path)
     refused_everywhere(checkpoint, f"a directory {PALIGEMMA_TOKENIZER!r} in the working directory would be loaded")
+    assert check_checkpoint.tokenizer_refusals(CRConfig.from_pretrained(checkpoint), None) == [
+        f"config.json: a directory {PALIGEMMA_TOKENIZER!r} in the working directory would be loaded as "
+        "PaliGemma's tokenizer (transformers prefers a local path to the Hub): run from another directory"
+    ]
+    assert check_checkpoint.tokenizer_refusals(tiny_config(), None) == []  # the packaged tokenizer, not that directory
+    long = tiny_config(tokenizer_name="t" * 200)
+    assert check_checkpoint.tokenizer_refusals(long, None)[0].startswith(f"config.json: 'tokenizer_name' {'t' * 100!r} is neither")
 
 
 # ---------------------------------------------------------------- 4. run-time fields
