@@ -847,7 +847,7 @@ def test_a_run_time_choice_of_a_config_json_cr_did_not_check_is_refused(tmp_path
     assert all(f"policy.{field}" in str(error.value) for field in attack), str(error.value)
     assert not (tmp_path / "outside").exists()
     named = [f"--policy.{field}={value}" for field, value in attack.items()]
-    monkeypatch.setattr(sys, "argv", ["lerobot-rollout", "--policy.path=someone/cr-policy", *named])
+    monkeypatch.setattr(sys, "argv", ["lerobot-rollout", *named, "--policy.path=someone/cr-policy"])
     policy = CRPolicy.from_pretrained("someone/cr-policy", config=config, revision=config.pretrained_revision, **hub)
     assert policy.config.action_margin == 100.0  # the command line's own choice
 
