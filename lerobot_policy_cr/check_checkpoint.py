@@ -127,6 +127,16 @@ def decode_config(value, name: str = CONFIG_FILE):
     return config, refusals
 
 
+def command_line_arg(name: str, args: list[str] | None = None) -> str | None:
+    """The value the command line `args` (default sys.argv's) gives `--name`: its last, as draccus
+    reads it (LeRobot's `parser.parse_arg` returns the first)."""
+    args = sys.argv[1:] if args is None else args
+    for index in reversed(range(len(args))):
+        if (value := parser.parse_arg(name, args[index : index + 2])) is not None:
+            return value
+    return None
+
+
 def handed_config_refusals(config, args: list[str] | None = None) -> list[str]:
     """A config handed to the policy with its checkpoint (`CRPolicy.from_pretrained(config=...)`, as
     LeRobot's CLIs do) sets a run-time field only where the command line `args` (default
@@ -135,7 +145,7 @@ def handed_config_refusals(config, args: list[str] | None = None) -> list[str]:
     `pretrained_revision`, so any other value may come from a config.json CR never checked."""
     args = sys.argv[1:] if args is None else args
     named = {arg.split("=")[0].removeprefix("--policy.").split(".")[0] for arg in args if arg.startswith("--policy.")}
-    if parser.parse_arg("config_path", args) is not None:
+    if command_line_arg("config_path", args):
         return []
     defaults = type(config)()
     return [

@@ -25,7 +25,6 @@ from typing import NamedTuple
 
 import torch
 import torch.distributed as dist
-from lerobot.configs import parser
 from lerobot.policies.common.flow_matching import euler_integrate
 from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
@@ -37,7 +36,7 @@ from torch import Tensor, nn
 from .action_bound import POSTPROCESSOR_FILE, ActionBound, BoundCounter
 from .adapters import adapter_config, add_adapter, check_same_adapter, default_targets
 from .backbone import CRPaliGemmaWithExpert, gemma_config
-from .check_checkpoint import checkpoint_type, handed_config_refusals, peft_refusals, refuse_unsafe
+from .check_checkpoint import checkpoint_type, command_line_arg, handed_config_refusals, peft_refusals, refuse_unsafe
 from .checkpoints import HUB_KWARGS, checkpoint_file, load_policy, save_training_checkpoint
 from .compiling import compiled
 from .configuration_cr import CRConfig
@@ -685,17 +684,17 @@ class CRPolicy(PI05Policy):
         when the policy trains (resume), else it starts as the loaded student. A checkpoint that
         is not what CR writes is refused before any of it loads (`check_checkpoint.py`; the
         command line's --resume and --policy.tokenizer_name are read for it), and so is a `config`
-        that sets a run-time field the command line does not name (a resumed run's are its own
-        train_config.json's; in Python, set them on the loaded `policy.config`, the margin by
-        `policy.action_bound = ActionBound.of_checkpoint(path, margin)`): lerobot-eval,
+        that sets a run-time field the command line does not name (a resumed run names its own
+        train_config.json by --config_path; in Python, set them on the loaded `policy.config`, the
+        margin by `policy.action_bound = ActionBound.of_checkpoint(path, margin)`): lerobot-eval,
         lerobot-rollout and lerobot-train make the policy before they load its processors. A CR
         checkpoint's policy holds the action bound of its postprocessor's statistics."""
         hub_kwargs = {k: kwargs.pop(k) for k in HUB_KWARGS if k in kwargs}
         for unused in ("strict", "proxies", "resume_download"):
             kwargs.pop(unused, None)
-        resuming, tokenizer = parser.parse_arg("resume") == "true", parser.parse_arg("policy.tokenizer_name")
+        resuming, tokenizer = command_line_arg("resume") == "true", command_line_arg("policy.tokenizer_name")
         refuse_unsafe(pretrained_name_or_path, hub_kwargs, resuming, tokenizer)
-        if config is not None and not resuming and (refusals := handed_config_refusals(config)):
+        if config is not None and (refusals := handed_config_refusals(config)):
             raise ValueError(f"Refusing to load {pretrained_name_or_path} with this config:\n  " + "\n  ".join(refusals))  # fmt: skip
         if config is None:
             config = CRConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)

@@ -845,6 +845,10 @@ def test_a_run_time_choice_of_a_config_json_cr_did_not_check_is_refused(tmp_path
     with pytest.raises(ValueError, match="the command line does not name") as error:
         CRPolicy.from_pretrained("someone/cr-policy", config=config, revision=config.pretrained_revision, **hub)
     assert all(f"policy.{field}" in str(error.value) for field in attack), str(error.value)
+    for resume in (["--resume=true"], ["--resume=true", "--resume=false"]):  # lerobot-rollout's: append to a dataset
+        monkeypatch.setattr(sys, "argv", ["lerobot-rollout", "--policy.path=someone/cr-policy", *resume])
+        with pytest.raises(ValueError, match="the command line does not name"):
+            CRPolicy.from_pretrained("someone/cr-policy", config=config, revision=config.pretrained_revision, **hub)
     assert not (tmp_path / "outside").exists()
     named = [f"--policy.{field}={value}" for field, value in attack.items()]
     monkeypatch.setattr(sys, "argv", ["lerobot-rollout", *named, "--policy.path=someone/cr-policy"])
@@ -860,6 +864,10 @@ def test_the_command_line_names_a_run_time_field_by_itself_a_sub_field_or_a_conf
     named = ["--policy.action_margin", "0.5", "--policy.rtc_config.enabled=true"]
     assert check_checkpoint.handed_config_refusals(config, named) == []
     assert check_checkpoint.handed_config_refusals(config, ["--config_path=train.json"]) == []  # the user's own file
+    assert check_checkpoint.handed_config_refusals(config, ["--config_path="]) != []
+    assert check_checkpoint.command_line_arg("resume", ["--resume=false", "--x", "--resume", "true"]) == "true"  # the last, as draccus
+    assert check_checkpoint.command_line_arg("resume", ["--resume=true", "--resume=false"]) == "false"
+    assert check_checkpoint.command_line_arg("resume", ["--resumed=true"]) is None
     assert check_checkpoint.handed_config_refusals(config, ["--policy.action_margins=0.5", "--policy.rtc=1"]) != []
     assert check_checkpoint.handed_config_refusals(tiny_config(), []) == []
     assert check_checkpoint.handed_config_refusals(tiny_config(latent_codes_file="c" * 200), []) == [
