@@ -54,7 +54,7 @@ from safetensors.torch import load_file
 
 from .adapters import ADAPTER_CONFIG_FILE, ADAPTER_WEIGHTS_FILE, default_targets
 from .checkpoints import checkpoint_file
-from .configuration_cr import PALIGEMMA_TOKENIZER, RUN_TIME_FIELDS, CRConfig, cost_refusals
+from .configuration_cr import PALIGEMMA_TOKENIZER, RUN_TIME_FIELDS, CRConfig, cost_refusals, run_time_defaults
 from .tiny_tokenizer import PACKAGED_TOKENIZER
 
 CONFIG_FILE = "config.json"
@@ -117,9 +117,9 @@ def decode_config(value, name: str = CONFIG_FILE):
         except (Exception, SystemExit) as error:  # draccus exits on what argparse refuses
             return None, [f"{name}: does not decode as {POLICY_TYPES[policy_type].__name__}: {first_line(error)}"]
     refusals = [f"{name}: {refusal}" for refusal in cost_refusals(config)]
-    defaults = POLICY_TYPES[policy_type]()
-    for field in RUN_TIME_FIELDS:
-        if field in fields and fields[field] != getattr(defaults, field):
+    defaults = run_time_defaults(POLICY_TYPES[policy_type])
+    for field, default in defaults.items():
+        if field in fields and fields[field] != default:
             refusals.append(
                 f"{name}: {field!r} is set: how a run acts is the command line's, never a checkpoint's: "
                 f"remove it and pass --policy.{field}=... when you run the policy"
@@ -147,12 +147,11 @@ def handed_config_refusals(config, args: list[str] | None = None) -> list[str]:
     named = {arg.split("=")[0].removeprefix("--policy.").split(".")[0] for arg in args if arg.startswith("--policy.")}
     if command_line_arg("config_path", args):
         return []
-    defaults = type(config)()
     return [
         f"policy.{field} is {repr(getattr(config, field))[:100]}, but the command line does not name it: how a run "
         f"acts is the command line's (--policy.{field}=...), never a checkpoint's config.json"
-        for field in RUN_TIME_FIELDS
-        if getattr(config, field) != getattr(defaults, field) and field not in named
+        for field, default in run_time_defaults(type(config)).items()
+        if getattr(config, field) != default and field not in named
     ]
 
 

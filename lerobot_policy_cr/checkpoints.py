@@ -18,7 +18,6 @@ teacher starts as the loaded student.
 """
 
 import copy
-import dataclasses
 import logging
 import math
 import os
@@ -41,7 +40,7 @@ from .adapters import (
     add_adapter,
     load_adapter_state,
 )
-from .configuration_cr import RUN_TIME_FIELDS
+from .configuration_cr import run_time_defaults
 
 # The safetensors dtypes a network's weights are stored in: what `refuse_oversized` counts.
 WEIGHT_DTYPES = ("F16", "BF16", "F32", "F64")
@@ -62,7 +61,7 @@ def save_inference_files(policy, directory: Path, state_dict: dict[str, Tensor] 
     """config.json, with the run-time fields at their defaults (how a run acts is its command
     line's, `configuration_cr.RUN_TIME_FIELDS`), and the student: model.safetensors, or with an
     adapter PEFT's adapter_config.json and adapter_model.safetensors beside policy_buffers.safetensors."""
-    defaults = {f.name: f.default for f in dataclasses.fields(policy.config) if f.name in RUN_TIME_FIELDS}
+    defaults = run_time_defaults(type(policy.config))
     config = copy.copy(policy.config)
     for name, value in defaults.items():
         setattr(config, name, value)

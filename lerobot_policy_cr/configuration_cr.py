@@ -4,6 +4,7 @@ Every π0.5 field keeps its name and meaning (this class subclasses `PI05Config`
 defaults below that differ from π0.5 are the paper's "Default H16 training configuration".
 """
 
+import dataclasses
 from dataclasses import dataclass
 
 from lerobot.configs import PreTrainedConfig
@@ -34,6 +35,12 @@ RUN_TIME_FIELDS = (
     "pretrained_revision",
 )  # fmt: skip
 OUT_OF_BOUND_CHOICES = ("refuse", "count")
+
+
+def run_time_defaults(config_class) -> dict:
+    """{field: default} of the `RUN_TIME_FIELDS` a config class has, in their order."""
+    defaults = {f.name: f.default for f in dataclasses.fields(config_class)}
+    return {name: defaults[name] for name in RUN_TIME_FIELDS if name in defaults}
 
 
 # One call's sequence lengths, which its time and memory follow whatever the weights (the fields

@@ -693,9 +693,9 @@ class CRPolicy(PI05Policy):
         for unused in ("strict", "proxies", "resume_download"):
             kwargs.pop(unused, None)
         resuming, tokenizer = command_line_arg("resume") == "true", command_line_arg("policy.tokenizer_name")
-        refuse_unsafe(pretrained_name_or_path, hub_kwargs, resuming, tokenizer)
         if config is not None and (refusals := handed_config_refusals(config)):
             raise ValueError(f"Refusing to load {pretrained_name_or_path} with this config:\n  " + "\n  ".join(refusals))  # fmt: skip
+        refuse_unsafe(pretrained_name_or_path, hub_kwargs, resuming, tokenizer)
         if config is None:
             config = CRConfig.from_pretrained(pretrained_name_or_path, **hub_kwargs)
         policy = load_policy(cls, pretrained_name_or_path, config, hub_kwargs, kwargs)
