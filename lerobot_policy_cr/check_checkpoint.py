@@ -28,17 +28,20 @@ One rule: a checkpoint passes when it is what CR writes.
   (`tokenizer_refusals`): a tokenizer's files are outside the checkpoint and run on every call.
 - An adapter (adapter_config.json) is a LoRA on a base other than the checkpoint, names no regular
   expression but CR's default targets, and the rank its weights hold.
-- train_config.json's policy is config.json's (its run-time fields are the run's own command line,
-  as LeRobot recorded it; a latent-codes file aside) and, when the run is resumed, its output_dir
-  is the run that holds the checkpoint, and it adds no adapter the checkpoint does not hold.
+- train_config.json's policy is config.json's (a latent-codes file aside) and, when the run is
+  resumed (`--config_path` names it: `resumes`), its output_dir is the run that holds the
+  checkpoint, its training_state/ holds regular files, and it adds no adapter the checkpoint does
+  not hold.
 - A config handed to the policy with the checkpoint (LeRobot's CLIs read config.json at the Hub's
-  main revision and load the checkpoint at `pretrained_revision`) sets no run-time field the
-  command line does not name, itself or by a config file (`handed_config_refusals`).
+  main revision and load the checkpoint at `pretrained_revision`; a resumed run hands over its
+  train_config.json's policy) sets no run-time field, to the leaf, that the command line does not
+  name, by a flag or a config file of the user's own (`handed_config_refusals`).
 Safetensors files hold tensors only; a config that would build a network (adapter included) over
 twice the size of its weights is refused before it is built (`checkpoints.refuse_oversized`).
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -47,6 +50,7 @@ from pathlib import Path
 
 import draccus
 import torch
+import yaml
 from lerobot.configs import parser
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from safetensors import safe_open
@@ -137,22 +141,79 @@ def command_line_arg(name: str, args: list[str] | None = None) -> str | None:
     return None
 
 
-def handed_config_refusals(config, args: list[str] | None = None) -> list[str]:
-    """A config handed to the policy with its checkpoint (`CRPolicy.from_pretrained(config=...)`, as
-    LeRobot's CLIs do) sets a run-time field only where the command line `args` (default
-    sys.argv's) names it, or names a config file of its own (`--config_path`): those CLIs read a
-    Hub repo's config.json at its main revision and load (and CR checks) the checkpoint at
-    `pretrained_revision`, so any other value may come from a config.json CR never checked."""
+def config_file_arg(args: list[str]) -> Path | None:
+    """The file `--config_path` names, as LeRobot's CLIs read it (`parser.wrap`: the first; a
+    directory stands for the train_config.json in it); None for no local file."""
+    if not (value := parser.parse_arg("config_path", args)) or not os.path.exists(value):
+        return None
+    return Path(value) / TRAIN_CONFIG_FILE if os.path.isdir(value) else Path(value)
+
+
+def resumes(checkpoint, args: list[str] | None = None) -> bool:
+    """Whether the command line `args` (default sys.argv's) resumes the run that holds `checkpoint`:
+    lerobot-train resumes the checkpoint whose train_config.json `--config_path` names, whether
+    `--resume` or the file itself (`"resume": true`) asked for it."""
     args = sys.argv[1:] if args is None else args
-    named = {arg.split("=")[0].removeprefix("--policy.").split(".")[0] for arg in args if arg.startswith("--policy.")}
-    if command_line_arg("config_path", args):
-        return []
-    return [
-        f"policy.{field} is {repr(getattr(config, field))[:100]}, but the command line does not name it: how a run "
-        f"acts is the command line's (--policy.{field}=...), never a checkpoint's config.json"
-        for field, default in run_time_defaults(type(config)).items()
-        if getattr(config, field) != default and field not in named
-    ]
+    file = config_file_arg(args)
+    return file is not None and os.path.isdir(checkpoint) and file.resolve().parent == Path(checkpoint).resolve()
+
+
+def config_file_fields(checkpoint, args: list[str]) -> set[str]:
+    """The policy fields, dotted to the leaf (`rtc_config.enabled`), that a `--config_path` file of
+    the user's own sets (YAML or JSON, as LeRobot reads one); a file in the checkpoint (a resumed
+    run's train_config.json) is the checkpoint's, and names none."""
+    file = config_file_arg(args)
+    if file is None or file.suffix not in (".json", ".yaml", ".yml") or not file.is_file():
+        return set()
+    if os.path.isdir(checkpoint) and file.resolve().is_relative_to(Path(checkpoint).resolve()):
+        return set()
+    text = file.read_text()
+    content = json.loads(text) if file.suffix == ".json" else yaml.safe_load(text)
+    policy = content.get("policy") if isinstance(content, dict) else None
+    return set(dotted_leaves(policy, "")) if isinstance(policy, dict) else set()
+
+
+def dotted_leaves(value, path: str) -> dict[str, object]:
+    """{dotted path: leaf} of a dataclass or a dict, nested ones included (`path` itself for a leaf)."""
+    if dataclasses.is_dataclass(value):
+        value = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
+    if not isinstance(value, dict) or not value:
+        return {path: value}
+    return {leaf: v for key, item in value.items() for leaf, v in dotted_leaves(item, f"{path}.{key}".lstrip(".")).items()}  # fmt: skip
+
+
+def handed_config_refusals(config, checkpoint, args: list[str] | None = None) -> list[str]:
+    """A config handed to the policy with its `checkpoint` (`CRPolicy.from_pretrained(config=...)`,
+    as LeRobot's CLIs do) sets a run-time field, each leaf of a nested one (`rtc_config.enabled`),
+    only where the command line `args` (default sys.argv's) names it: a flag, itself or a field
+    above it, or a `--config_path` file of the user's own that sets it (`config_file_fields`).
+    LeRobot's CLIs read a Hub repo's config.json at its main revision and load (and CR checks) the
+    checkpoint at `pretrained_revision`, and a resumed run hands over its train_config.json's
+    policy: either may come from a file CR never checked, or from the checkpoint."""
+    args = sys.argv[1:] if args is None else args
+    flags = {arg.split("=")[0].removeprefix("--policy.") for arg in args if arg.startswith("--policy.")}
+    named = flags | config_file_fields(checkpoint, args)
+
+    def is_named(path: str, below: bool = False) -> bool:
+        return any(path == n or path.startswith(f"{n}.") or below and n.startswith(f"{path}.") for n in named)
+
+    refusals = []
+    for field, default in run_time_defaults(type(config)).items():
+        value = getattr(config, field)
+        if value == default:
+            continue
+        if (default is None or value is None) and not is_named(field, below=True):  # the field itself is chosen
+            differ = [field]
+        else:  # a dataclass made by naming a leaf: its other leaves at the dataclass's own defaults
+            baseline = dotted_leaves(type(value)() if default is None and dataclasses.is_dataclass(value) else default, field)
+            leaves = dotted_leaves(value, field)
+            differ = [p for p in leaves | baseline if leaves.get(p, ...) != baseline.get(p, ...) and not is_named(p)]
+        refusals += [
+            f"policy.{path} is {repr(dotted_leaves(value, field).get(path, value))[:100]}, but the command line does "
+            f"not name it: how a run acts is the command line's (--policy.{path}=...), never a checkpoint's config.json"
+            for path in differ
+        ]
+    return refusals
 
 
 def model_fields(value: dict) -> dict:

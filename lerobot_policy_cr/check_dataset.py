@@ -17,16 +17,23 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from lerobot.datasets import LeRobotDatasetMetadata
 from lerobot.datasets.io_utils import write_stats
 from lerobot.utils.constants import ACTION, HF_LEROBOT_HOME, OBS_STATE
 
+from .check_checkpoint import first_line
 from .checkpoints import irregular
 from .configuration_cr import CRConfig
 from .processor_cr import repair_degenerate_quantiles, statistics_refusals
 
 MAX_META_JSON_BYTES = 64 << 20  # info.json and stats.json: a few KB, a few MB for many features
+# LeRobot's reader decodes meta/'s parquet files into the datasets cache (disk, then memory maps):
+# a file may decode to this many times its size, or to the floor, whichever is more.
+META_PARQUET_EXPANSION, META_PARQUET_FLOOR = 64, 256 << 20
 QUANTILE_FIX = (
     "python -m lerobot.scripts.augment_dataset_quantile_stats --repo-id={repo_id} --root=<dataset root>"
 )
@@ -40,6 +47,7 @@ def _names(feature: dict) -> list[str]:
 def meta_refusals(meta: LeRobotDatasetMetadata) -> list[str]:
     """One line per malformed field of the dataset's meta/ files that CR reads: the features (each a
     dict with a dtype and a shape of positive ints, names a list or a dict of lists), fps, the
+    episode, frame and task counts (those meta/ holds), the
     statistics (finite, low <= high, a state's and an action's of the feature's length); a state
     and an action feature, each camera of shape [height, width, channels]."""
     refusals = []
@@ -62,6 +70,15 @@ def meta_refusals(meta: LeRobotDatasetMetadata) -> list[str]:
             refusals.append(f"meta/info.json: no {key!r} feature: CR needs one")
     if not (isinstance(meta.fps, int | float) and not isinstance(meta.fps, bool) and 0 < meta.fps < math.inf):
         refusals.append("meta/info.json: 'fps' is not a positive finite number")
+    episodes = meta.episodes
+    held = {
+        "total_episodes": len(episodes) if episodes is not None else 0,
+        "total_frames": sum(episodes["length"]) if episodes is not None and "length" in episodes.column_names else None,
+        "total_tasks": len(meta.tasks) if meta.tasks is not None else 0,
+    }  # fmt: skip
+    for field, count in held.items():
+        if count is not None and getattr(meta, field) != count:
+            refusals.append(f"meta/info.json: '{field}' is {str(getattr(meta, field))[:40]}, but meta/ holds {count}: LeRobot's reader sizes its indices by it")  # fmt: skip
     stats = meta.stats or {}
     if not isinstance(stats, dict):
         return refusals + ["meta/stats.json: not a dict of statistics"]
@@ -97,7 +114,60 @@ def meta_file_refusals(root: Path) -> list[str]:
             refusals.append(f"{name} is {kind}: a dataset's meta/ files are regular files inside it")
         elif path.suffix in (".json", ".jsonl") and path.stat().st_size > MAX_META_JSON_BYTES:
             refusals.append(f"{name}: over {MAX_META_JSON_BYTES} bytes: LeRobot's meta/ JSON files are a few KB")
+        elif path.suffix == ".parquet":
+            limit = max(META_PARQUET_FLOOR, META_PARQUET_EXPANSION * path.stat().st_size)
+            try:
+                decoded = parquet_decoded_bytes(path, limit)
+            except (OSError, pa.ArrowException) as error:
+                refusals.append(f"{name}: not a parquet file ({type(error).__name__}: {first_line(error)})")
+                continue
+            if decoded > limit:
+                refusals.append(
+                    f"{name}: decodes to over {limit} bytes ({META_PARQUET_EXPANSION}x its size, at least "
+                    f"{META_PARQUET_FLOOR}): LeRobot's reader would write it so into the datasets cache"
+                )
     return refusals
+
+
+def parquet_decoded_bytes(path: Path, limit: int) -> int:
+    """The bytes a parquet file decodes to (as the datasets cache stores it), counted up to past
+    `limit`: fixed-width columns from the file's metadata, strings and binaries by reading them a row
+    group at a time as dictionaries (one shared value may stand for every row)."""
+    metadata = pq.read_metadata(path)
+    variable = sorted({c.path for c in (metadata.schema.column(i) for i in range(metadata.num_columns)) if c.physical_type == "BYTE_ARRAY"})  # fmt: skip
+    total = 0
+    for group in range(metadata.num_row_groups):
+        for index in range(metadata.num_columns):
+            column = metadata.row_group(group).column(index)
+            width = {"BOOLEAN": 1, "INT32": 4, "FLOAT": 4, "INT64": 8, "DOUBLE": 8, "INT96": 12}.get(column.physical_type)  # fmt: skip
+            if column.physical_type == "FIXED_LEN_BYTE_ARRAY":
+                width = metadata.schema.column(index).length
+            total += column.num_values * width if width is not None else 0
+        if total > limit:
+            return total
+    if variable:
+        reader = pq.ParquetFile(path, read_dictionary=variable)
+        top = sorted({p.split(".")[0] for p in variable})
+        for group in range(metadata.num_row_groups):
+            for column in reader.read_row_group(group, columns=top).columns:
+                total += byte_length(column.combine_chunks() if column.num_chunks != 1 else column.chunk(0))
+                if total > limit:
+                    return total
+    return total
+
+
+def byte_length(array: pa.Array) -> int:
+    """The bytes of an array's string and binary values, a dictionary's expanded (lists and
+    structs read through)."""
+    if pa.types.is_dictionary(array.type):  # each row's value's length, never the values themselves
+        return int(pc.sum(pc.binary_length(array.dictionary).take(array.indices)).as_py() or 0)
+    if pa.types.is_list(array.type) or pa.types.is_large_list(array.type) or pa.types.is_fixed_size_list(array.type):
+        return byte_length(array.flatten())
+    if pa.types.is_struct(array.type):
+        return sum(byte_length(array.field(i)) for i in range(array.type.num_fields))
+    if pa.types.is_string(array.type) or pa.types.is_binary(array.type) or pa.types.is_large_string(array.type) or pa.types.is_large_binary(array.type):  # fmt: skip
+        return int(pc.sum(pc.binary_length(array)).as_py() or 0)
+    return 0
 
 
 def describe(meta: LeRobotDatasetMetadata, config: CRConfig) -> list[str]:

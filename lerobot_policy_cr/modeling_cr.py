@@ -36,7 +36,7 @@ from torch import Tensor, nn
 from .action_bound import POSTPROCESSOR_FILE, ActionBound, BoundCounter
 from .adapters import adapter_config, add_adapter, check_same_adapter, default_targets
 from .backbone import CRPaliGemmaWithExpert, gemma_config
-from .check_checkpoint import checkpoint_type, command_line_arg, handed_config_refusals, peft_refusals, refuse_unsafe
+from .check_checkpoint import checkpoint_type, command_line_arg, handed_config_refusals, peft_refusals, refuse_unsafe, resumes
 from .checkpoints import HUB_KWARGS, checkpoint_file, load_policy, save_training_checkpoint
 from .compiling import compiled
 from .configuration_cr import CRConfig
@@ -683,17 +683,18 @@ class CRPolicy(PI05Policy):
         dir), strictly (`checkpoints.load_policy`). The teacher is read from teacher.safetensors
         when the policy trains (resume), else it starts as the loaded student. A checkpoint that
         is not what CR writes is refused before any of it loads (`check_checkpoint.py`; the
-        command line's --resume and --policy.tokenizer_name are read for it), and so is a `config`
-        that sets a run-time field the command line does not name (a resumed run names its own
-        train_config.json by --config_path; in Python, set them on the loaded `policy.config`, the
-        margin by `policy.action_bound = ActionBound.of_checkpoint(path, margin)`): lerobot-eval,
+        command line's --config_path, which resumes a run, and --policy.tokenizer_name are read for
+        it), and so is a `config` that sets a run-time field the command line does not name (by a
+        flag or a --config_path file of the user's own; a resumed run's train_config.json is the
+        checkpoint's; in Python, set them on the loaded `policy.config`, the margin by
+        `policy.action_bound = ActionBound.of_checkpoint(path, margin)`): lerobot-eval,
         lerobot-rollout and lerobot-train make the policy before they load its processors. A CR
         checkpoint's policy holds the action bound of its postprocessor's statistics."""
         hub_kwargs = {k: kwargs.pop(k) for k in HUB_KWARGS if k in kwargs}
         for unused in ("strict", "proxies", "resume_download"):
             kwargs.pop(unused, None)
-        resuming, tokenizer = command_line_arg("resume") == "true", command_line_arg("policy.tokenizer_name")
-        if config is not None and (refusals := handed_config_refusals(config)):
+        resuming, tokenizer = resumes(pretrained_name_or_path), command_line_arg("policy.tokenizer_name")
+        if config is not None and (refusals := handed_config_refusals(config, pretrained_name_or_path)):
             raise ValueError(f"Refusing to load {pretrained_name_or_path} with this config:\n  " + "\n  ".join(refusals))  # fmt: skip
         refuse_unsafe(pretrained_name_or_path, hub_kwargs, resuming, tokenizer)
         if config is None:

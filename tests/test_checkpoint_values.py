@@ -856,21 +856,25 @@ def test_a_run_time_choice_of_a_config_json_cr_did_not_check_is_refused(tmp_path
     assert policy.config.action_margin == 100.0  # the command line's own choice
 
 
+def handed_fields(config, args, checkpoint="checkpoint") -> list[str]:
+    return [line.split(" is ")[0] for line in check_checkpoint.handed_config_refusals(config, str(checkpoint), args)]
+
+
 def test_the_command_line_names_a_run_time_field_by_itself_a_sub_field_or_a_config_file():
     from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
     config = tiny_config(action_margin=0.5, rtc_config=RTCConfig(enabled=True))
-    assert [line.split(" is ")[0] for line in check_checkpoint.handed_config_refusals(config, [])] == ["policy.action_margin", "policy.rtc_config"]  # fmt: skip
+    assert handed_fields(config, []) == ["policy.action_margin", "policy.rtc_config"]
     named = ["--policy.action_margin", "0.5", "--policy.rtc_config.enabled=true"]
-    assert check_checkpoint.handed_config_refusals(config, named) == []
-    assert check_checkpoint.handed_config_refusals(config, ["--config_path=train.json"]) == []  # the user's own file
-    assert check_checkpoint.handed_config_refusals(config, ["--config_path="]) != []
+    assert check_checkpoint.handed_config_refusals(config, "checkpoint", named) == []
+    assert handed_fields(config, ["--config_path=absent.yaml"]) == ["policy.action_margin", "policy.rtc_config"]
+    assert handed_fields(config, ["--config_path="]) == ["policy.action_margin", "policy.rtc_config"]
     assert check_checkpoint.command_line_arg("resume", ["--resume=false", "--x", "--resume", "true"]) == "true"  # the last, as draccus
     assert check_checkpoint.command_line_arg("resume", ["--resume=true", "--resume=false"]) == "false"
     assert check_checkpoint.command_line_arg("resume", ["--resumed=true"]) is None
-    assert check_checkpoint.handed_config_refusals(config, ["--policy.action_margins=0.5", "--policy.rtc=1"]) != []
-    assert check_checkpoint.handed_config_refusals(tiny_config(), []) == []
-    assert check_checkpoint.handed_config_refusals(tiny_config(latent_codes_file="c" * 200), []) == [
+    assert handed_fields(config, ["--policy.action_margins=0.5", "--policy.rtc=1"]) == ["policy.action_margin", "policy.rtc_config"]  # fmt: skip
+    assert check_checkpoint.handed_config_refusals(tiny_config(), "checkpoint", []) == []
+    assert check_checkpoint.handed_config_refusals(tiny_config(latent_codes_file="c" * 200), "checkpoint", []) == [
         f"policy.latent_codes_file is '{'c' * 99}, but the command line does not name it: how a run acts is the "
         "command line's (--policy.latent_codes_file=...), never a checkpoint's config.json"
     ]
@@ -965,3 +969,128 @@ def test_check_dataset_reads_only_regular_meta_files(dataset, capsys, name, kind
     assert outcome["code"] == 1
     err = capsys.readouterr().err.splitlines()
     assert err == [f"! meta/{name} is {'a FIFO' if kind == 'fifo' else 'a symlink'}: a dataset's meta/ files are regular files inside it"]  # fmt: skip
+
+
+# ---------------------------------------------------------------- 10. what the fifth attacker found
+def test_a_run_resumes_when_its_config_path_names_it_whatever_resume_says(genuine, tmp_path, monkeypatch):
+    """lerobot-train resumed a train_config.json holding "resume": true without a --resume flag
+    (and read `--resume="true "` as true): CR checked it as not resumed, so its output_dir chose
+    where the run wrote checkpoints and a FIFO in training_state/ hung the run."""
+    run, checkpoint = run_layout(genuine, tmp_path, output_dir=str(tmp_path / "elsewhere"), resume=True)
+    names = (f"{checkpoint}/train_config.json", str(checkpoint), os.path.relpath(checkpoint / "train_config.json"))
+    for config_path in names:
+        for resume in ([], ["--resume=true "], ["--resume=false"]):
+            assert check_checkpoint.resumes(checkpoint, [f"--config_path={config_path}", *resume]), (config_path, resume)  # fmt: skip
+    assert check_checkpoint.resumes(checkpoint, ["--config_path", str(checkpoint), "--config_path=other.yaml"])  # the first, as LeRobot  # fmt: skip
+    (tmp_path / "rollout.yaml").write_text("fps: 10\n")
+    for args in ([], ["--resume=true"], [f"--config_path={tmp_path}/rollout.yaml"], ["--config_path=other.yaml", f"--config_path={checkpoint}"]):  # fmt: skip
+        assert not check_checkpoint.resumes(checkpoint, args), args
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", f"--config_path={checkpoint}/train_config.json"])
+    with pytest.raises(ValueError, match=f"'output_dir' is not {run}"):
+        CRPolicy.from_pretrained(checkpoint)
+    edit_json(checkpoint, "train_config.json", lambda v: v.update({"output_dir": str(run)}))
+    state = checkpoint.parent / "training_state" / "training_step.json"
+    state.unlink()
+    os.mkfifo(state)
+    with pytest.raises(ValueError, match="training_state/training_step.json: not a regular file"):
+        CRPolicy.from_pretrained(checkpoint)
+
+
+def test_a_resumed_run_takes_its_run_time_fields_from_the_command_line(genuine, tmp_path):
+    """A resumed run hands over train_config.json's policy, the checkpoint's file: it names none."""
+    run, checkpoint = run_layout(genuine, tmp_path)
+    resume = [f"--config_path={checkpoint}/train_config.json", "--resume=true"]
+    assert handed_fields(tiny_config(compile_model=True), resume, checkpoint) == ["policy.compile_model"]
+    assert handed_fields(tiny_config(compile_model=True), [*resume, "--policy.compile_model=true"], checkpoint) == []
+    assert handed_fields(tiny_config(), resume, checkpoint) == []
+
+
+def test_a_config_file_of_the_users_own_names_only_the_fields_it_sets(tmp_path, monkeypatch):
+    """Any --config_path (a rollout YAML of the user's) let a Hub repo's main config.json choose the
+    bound again (margin 100: +-2010 for data in +-10); naming one leaf of rtc_config let the handed
+    config choose the others."""
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+    config = tiny_config(action_margin=0.5, rtc_config=RTCConfig(max_guidance_weight=1e9))
+    checkpoint = tmp_path / "checkpoint"
+    checkpoint.mkdir()
+    user = tmp_path / "rollout.yaml"
+    user.write_text("fps: 10\npolicy:\n  path: someone/cr-policy\n")
+    assert handed_fields(config, [f"--config_path={user}"], checkpoint) == ["policy.action_margin", "policy.rtc_config"]
+    user.write_text("policy:\n  action_margin: 0.5\n  rtc_config:\n    enabled: true\n")
+    assert handed_fields(config, [f"--config_path={user}"], checkpoint) == ["policy.rtc_config.max_guidance_weight"]
+    assert handed_fields(config, ["--policy.action_margin=0.5", "--policy.rtc_config.enabled=true"], checkpoint) == ["policy.rtc_config.max_guidance_weight"]  # fmt: skip
+    assert handed_fields(config, ["--policy.action_margin=0.5", '--policy.rtc_config={"max_guidance_weight": 1e9}'], checkpoint) == []  # fmt: skip
+    chosen = {"policy": {"action_margin": 0.5, "rtc_config": {"max_guidance_weight": 1e9}}}
+    (tmp_path / "rollout.json").write_text(json.dumps(chosen))
+    assert handed_fields(config, [f"--config_path={tmp_path}/rollout.json"], checkpoint) == []
+    (checkpoint / "train_config.json").write_text(json.dumps(chosen))  # the same, but the checkpoint's
+    for config_path in (checkpoint, checkpoint / "train_config.json"):
+        assert handed_fields(config, [f"--config_path={config_path}"], checkpoint) == ["policy.action_margin", "policy.rtc_config"]  # fmt: skip
+    nan = tiny_config()
+    nan.action_margin = math.nan  # never equal to itself, nor to the default
+    assert handed_fields(nan, [], checkpoint) == ["policy.action_margin"]
+
+
+def test_a_rollout_yaml_of_the_users_lets_no_hub_config_choose_the_bound(tmp_path, monkeypatch):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    save_checkpoint(tmp_path / "checkpoint")
+    absent = ("adapter_config.json", "teacher.safetensors", "train_config.json")
+    old = hub_cache(tmp_path / "checkpoint", tmp_path / "cache", absent)
+    main = hub_cache(tmp_path / "checkpoint", tmp_path / "cache", absent, revision="2" * 40)
+    attack = {"pretrained_revision": old["revision"], "action_margin": 100.0, "out_of_bound_actions": "count"}
+    edit_json(tmp_path / "cache" / "models--someone--cr-policy" / "snapshots" / main["revision"], "config.json", lambda v: v.update(attack))  # fmt: skip
+    hub = {k: v for k, v in main.items() if k != "revision"}
+    (tmp_path / "rollout.yaml").write_text("fps: 10\n")
+    monkeypatch.setattr(sys, "argv", ["lerobot-rollout", f"--config_path={tmp_path}/rollout.yaml", "--policy.path=someone/cr-policy"])  # fmt: skip
+    config = PreTrainedConfig.from_pretrained("someone/cr-policy", **hub)  # as lerobot-rollout and lerobot-eval do
+    with pytest.raises(ValueError, match="policy.action_margin is 100.0, but the command line does not name it"):
+        CRPolicy.from_pretrained("someone/cr-policy", config=config, revision=config.pretrained_revision, **hub)
+
+
+def test_check_dataset_refuses_a_meta_parquet_file_that_decodes_to_far_more_than_its_size(dataset, capsys, tmp_path, monkeypatch):  # fmt: skip
+    """A 118 KB meta/episodes parquet (the genuine rows repeated, one 10 MB string every row shares
+    as a dictionary) wrote 4.0 GB into the datasets cache and ran out of memory."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from lerobot_policy_cr.check_dataset import main
+
+    repo_id, root = dataset
+    monkeypatch.setenv("HF_DATASETS_CACHE", str(tmp_path / "cache"))
+    episodes = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    genuine = pq.read_table(episodes)
+    shared = pa.array(["a" * (10 << 20)])
+    schema = genuine.schema.append(pa.field("pad", pa.dictionary(pa.int32(), pa.string())))
+    with pq.ParquetWriter(episodes, schema, compression="zstd") as writer:
+        for _ in range(3):  # 30 rows x 10 MiB = 300 MiB decoded, past the 256 MiB floor
+            pad = pa.DictionaryArray.from_arrays(pa.array([0] * 10, pa.int32()), shared)
+            writer.write_table(genuine.take(pa.array([0] * 10)).append_column("pad", pad))
+    assert episodes.stat().st_size < 1 << 20
+    started = time.monotonic()
+    assert main([repo_id, "--root", str(root)]) == 1
+    assert time.monotonic() - started < 30
+    limit = 256 << 20
+    assert capsys.readouterr().err.splitlines() == [
+        f"! meta/episodes/chunk-000/file-000.parquet: decodes to over {limit} bytes (64x its size, at least {limit}): "
+        "LeRobot's reader would write it so into the datasets cache"
+    ]
+    assert not (tmp_path / "cache").exists()
+    episodes.write_bytes(b"PAR1 not parquet")
+    assert main([repo_id, "--root", str(root)]) == 1
+    assert capsys.readouterr().err.startswith("! meta/episodes/chunk-000/file-000.parquet: not a parquet file (")
+
+
+@pytest.mark.parametrize("field, value, held", [("total_episodes", 10**12, 2), ("total_frames", 17, 16), ("total_tasks", 9, 2)])  # fmt: skip
+def test_check_dataset_refuses_counts_that_are_not_what_meta_holds(dataset, capsys, field, value, held):
+    """info.json's total_episodes of 10^12 passed, and LeRobot's dataset then ran out of memory
+    (`set(range(total_episodes))`)."""
+    from lerobot_policy_cr.check_dataset import main
+
+    repo_id, root = dataset
+    edit_meta(root, "info.json", lambda v: v.update({field: value}))
+    assert main([repo_id, "--root", str(root)]) == 1
+    assert capsys.readouterr().err.splitlines() == [
+        f"! meta/info.json: '{field}' is {value}, but meta/ holds {held}: LeRobot's reader sizes its indices by it"
+    ]
