@@ -1094,3 +1094,52 @@ def test_check_dataset_refuses_counts_that_are_not_what_meta_holds(dataset, caps
     assert capsys.readouterr().err.splitlines() == [
         f"! meta/info.json: '{field}' is {value}, but meta/ holds {held}: LeRobot's reader sizes its indices by it"
     ]
+
+
+# ---------------------------------------------------------------- 11. what mutation testing left
+def test_a_json_file_of_exactly_the_size_limit_is_read(genuine, tmp_path):
+    checkpoint = copy_of(genuine, tmp_path)
+    text = (checkpoint / "config.json").read_text()
+    (checkpoint / "config.json").write_text(text + " " * (check_checkpoint.MAX_FILE_BYTES - len(text.encode())))
+    assert check_checkpoint.report(checkpoint)["config.json"] == []
+    (checkpoint / "config.json").write_text(text + " " * (check_checkpoint.MAX_FILE_BYTES + 1 - len(text.encode())))
+    assert check_checkpoint.report(checkpoint)["config.json"] == [f"config.json: over {check_checkpoint.MAX_FILE_BYTES} bytes: CR writes a few KB"]  # fmt: skip
+
+
+def test_each_file_gets_its_own_verdict_whatever_another_says(genuine, tmp_path, monkeypatch):
+    from lerobot_policy_cr.configuration_cr import PALIGEMMA_TOKENIZER
+
+    checkpoint = copy_of(genuine, tmp_path)
+    (checkpoint / "config.json").write_text("[1, 2]")
+    assert check_checkpoint.report(checkpoint)["config.json"] == ["config.json: 'type' is not one of ('cr', 'pi05')"]
+    (checkpoint / "config.json").write_text("{not json")
+    monkeypatch.chdir(tmp_path)  # a PaliGemma-named directory is refused only for a config that decodes
+    (tmp_path / PALIGEMMA_TOKENIZER).mkdir(parents=True)
+    assert check_checkpoint.report(checkpoint, tokenizer="someone/tokenizer")["config.json"] == ["config.json: not readable JSON (JSONDecodeError)"]  # fmt: skip
+    shutil.copy(genuine / "config.json", checkpoint / "config.json")
+    edit_json(checkpoint, "config.json", lambda v: v.update({"compile_model": True}))  # decodes, refused
+    results = check_checkpoint.report(checkpoint)
+    assert results[PRE] == [f"{PRE}: not compared: config.json, which says what it must be, is refused"]
+    shutil.copy(genuine / "config.json", checkpoint / "config.json")
+    (checkpoint / PRE).unlink()
+    os.symlink(genuine / PRE, checkpoint / PRE)
+    edit_json(checkpoint, POST, lambda v: v.update({"name": "other"}))
+    results = check_checkpoint.report(checkpoint)
+    assert results[PRE] and results[POST], results  # the link's refusal reads on to the next file
+
+
+def test_a_hub_lora_checkpoint_is_read_whole_from_the_command_lines_hub_cache(tmp_path):
+    save_checkpoint(tmp_path / "checkpoint", adapter=True)
+    hub = hub_cache(tmp_path / "checkpoint", tmp_path / "cache", ("teacher.safetensors", "train_config.json"))
+    results = check_checkpoint.report("someone/cr-policy", hub)
+    assert "adapter_config.json" in results and all(lines == [] for lines in results.values()), results
+
+
+def test_an_untrusted_tokenizer_is_refused_word_for_word(genuine, tmp_path):
+    checkpoint = copy_of(genuine, tmp_path)
+    edit_json(checkpoint, "config.json", lambda v: v.update({"tokenizer_name": "someone/tokenizer"}))
+    assert check_checkpoint.report(checkpoint)["config.json"] == [
+        "config.json: 'tokenizer_name' 'someone/tokenizer' is neither PaliGemma's nor the packaged tokenizer: its "
+        "files would run on every call unchecked; to trust it, pass --policy.tokenizer_name=<the same> "
+        "(python -m lerobot_policy_cr.check_checkpoint: --tokenizer_name=<the same>)"
+    ]
