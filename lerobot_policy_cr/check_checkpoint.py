@@ -158,19 +158,19 @@ def resumes(checkpoint, args: list[str] | None = None) -> bool:
     return file is not None and os.path.isdir(checkpoint) and file.resolve().parent == Path(checkpoint).resolve()
 
 
-def config_file_fields(checkpoint, args: list[str]) -> set[str]:
-    """The policy fields, dotted to the leaf (`rtc_config.enabled`), that a `--config_path` file of
-    the user's own sets (YAML or JSON, as LeRobot reads one); a file in the checkpoint (a resumed
-    run's train_config.json) is the checkpoint's, and names none."""
+def config_file_fields(checkpoint, args: list[str]) -> dict[str, object]:
+    """{field: value} of the policy fields, dotted to the leaf (`rtc_config.enabled`), that a
+    `--config_path` file of the user's own sets (YAML or JSON, as LeRobot reads one); a file in the
+    checkpoint (a resumed run's train_config.json) is the checkpoint's, and sets none."""
     file = config_file_arg(args)
     if file is None or file.suffix not in (".json", ".yaml", ".yml") or not file.is_file():
-        return set()
+        return {}
     if os.path.isdir(checkpoint) and file.resolve().is_relative_to(Path(checkpoint).resolve()):
-        return set()
+        return {}
     text = file.read_text()
     content = json.loads(text) if file.suffix == ".json" else yaml.safe_load(text)
     policy = content.get("policy") if isinstance(content, dict) else None
-    return set(dotted_leaves(policy, "")) if isinstance(policy, dict) else set()
+    return dotted_leaves(policy, "") if isinstance(policy, dict) else {}
 
 
 def dotted_leaves(value, path: str) -> dict[str, object]:
@@ -186,30 +186,31 @@ def handed_config_refusals(config, checkpoint, args: list[str] | None = None) ->
     """A config handed to the policy with its `checkpoint` (`CRPolicy.from_pretrained(config=...)`,
     as LeRobot's CLIs do) sets a run-time field, each leaf of a nested one (`rtc_config.enabled`),
     only where the command line `args` (default sys.argv's) names it: a flag, itself or a field
-    above it, or a `--config_path` file of the user's own that sets it (`config_file_fields`).
+    above it, or a `--config_path` file of the user's own that sets it to that very value
+    (`config_file_fields`; LeRobot replaces a file's policy by `--policy.path`'s config.json).
     LeRobot's CLIs read a Hub repo's config.json at its main revision and load (and CR checks) the
     checkpoint at `pretrained_revision`, and a resumed run hands over its train_config.json's
     policy: either may come from a file CR never checked, or from the checkpoint."""
     args = sys.argv[1:] if args is None else args
     flags = {arg.split("=")[0].removeprefix("--policy.") for arg in args if arg.startswith("--policy.")}
-    named = flags | config_file_fields(checkpoint, args)
+    file = config_file_fields(checkpoint, args)  # LeRobot may replace the file's policy: the value must be its
 
-    def is_named(path: str, below: bool = False) -> bool:
-        return any(path == n or path.startswith(f"{n}.") or below and n.startswith(f"{path}.") for n in named)
+    def is_named(path: str, value) -> bool:
+        return any(path == n or path.startswith(f"{n}.") for n in flags) or path in file and file[path] == value
 
     refusals = []
     for field, default in run_time_defaults(type(config)).items():
         value = getattr(config, field)
         if value == default:
             continue
-        if (default is None or value is None) and not is_named(field, below=True):  # the field itself is chosen
-            differ = [field]
+        leaves = dotted_leaves(value, field)
+        if (default is None or value is None) and not any(n.startswith(f"{field}.") for n in (*flags, *file)):
+            differ = [field] if not is_named(field, value) else []  # the field itself is chosen
         else:  # a dataclass made by naming a leaf: its other leaves at the dataclass's own defaults
             baseline = dotted_leaves(type(value)() if default is None and dataclasses.is_dataclass(value) else default, field)
-            leaves = dotted_leaves(value, field)
-            differ = [p for p in leaves | baseline if leaves.get(p, ...) != baseline.get(p, ...) and not is_named(p)]
+            differ = [p for p in leaves | baseline if leaves.get(p, ...) != baseline.get(p, ...) and not is_named(p, leaves.get(p, ...))]  # fmt: skip
         refusals += [
-            f"policy.{path} is {repr(dotted_leaves(value, field).get(path, value))[:100]}, but the command line does "
+            f"policy.{path} is {repr(leaves.get(path, value))[:100]}, but the command line does "
             f"not name it: how a run acts is the command line's (--policy.{path}=...), never a checkpoint's config.json"
             for path in differ
         ]
@@ -458,12 +459,15 @@ def train_config_refusals(value, config_value, checkpoint_dir: str, resuming: bo
     if resuming:
         if value.get("peft") is not None and not os.path.lexists(Path(checkpoint_dir) / ADAPTER_CONFIG_FILE):
             refusals.append(f"{name}: 'peft' adds an adapter the checkpoint does not hold: a resumed run trains what it saved")  # fmt: skip
-        state = Path(checkpoint_dir).resolve().parent / "training_state"
-        for entry in sorted(state.iterdir()) if state.is_dir() else []:
+        checkpoint = Path(os.path.abspath(checkpoint_dir))  # as LeRobot reads the run: beside the path named
+        state = checkpoint.parent / "training_state"
+        if state.is_symlink() or os.path.lexists(state) and not state.is_dir():
+            refusals.append("training_state: not a directory (a link or a file): the resumed run would read it")
+        for entry in sorted(state.iterdir()) if state.is_dir() and not state.is_symlink() else []:
             if not entry.is_symlink() and entry.is_file():
                 continue
             refusals.append(f"training_state/{entry.name[:80]}: not a regular file (a link, FIFO or device): the resumed run would read it")  # fmt: skip
-        run = Path(checkpoint_dir).resolve().parents[2]
+        run = checkpoint.parents[2].resolve()
         output_dir = value.get("output_dir")
         if not isinstance(output_dir, str) or Path(output_dir).resolve() != run:
             refusals.append(

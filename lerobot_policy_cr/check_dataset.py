@@ -33,7 +33,9 @@ from .processor_cr import repair_degenerate_quantiles, statistics_refusals
 MAX_META_JSON_BYTES = 64 << 20  # info.json and stats.json: a few KB, a few MB for many features
 # LeRobot's reader decodes meta/'s parquet files into the datasets cache (disk, then memory maps):
 # a file may decode to this many times its size, or to the floor, whichever is more.
-META_PARQUET_EXPANSION, META_PARQUET_FLOOR = 64, 256 << 20
+META_PARQUET_EXPANSION, META_PARQUET_FLOOR = 16, 256 << 20
+ARROW_CHUNK_BYTES = 4 << 10  # what LeRobot's reader holds a column chunk (row group x column) in, measured
+EPISODE_COLUMNS = ("episode_index", "length", "dataset_from_index", "dataset_to_index")
 QUANTILE_FIX = (
     "python -m lerobot.scripts.augment_dataset_quantile_stats --repo-id={repo_id} --root=<dataset root>"
 )
@@ -70,15 +72,7 @@ def meta_refusals(meta: LeRobotDatasetMetadata) -> list[str]:
             refusals.append(f"meta/info.json: no {key!r} feature: CR needs one")
     if not (isinstance(meta.fps, int | float) and not isinstance(meta.fps, bool) and 0 < meta.fps < math.inf):
         refusals.append("meta/info.json: 'fps' is not a positive finite number")
-    episodes = meta.episodes
-    held = {
-        "total_episodes": len(episodes) if episodes is not None else 0,
-        "total_frames": sum(episodes["length"]) if episodes is not None and "length" in episodes.column_names else None,
-        "total_tasks": len(meta.tasks) if meta.tasks is not None else 0,
-    }  # fmt: skip
-    for field, count in held.items():
-        if count is not None and getattr(meta, field) != count:
-            refusals.append(f"meta/info.json: '{field}' is {str(getattr(meta, field))[:40]}, but meta/ holds {count}: LeRobot's reader sizes its indices by it")  # fmt: skip
+    refusals += episode_refusals(meta)
     stats = meta.stats or {}
     if not isinstance(stats, dict):
         return refusals + ["meta/stats.json: not a dict of statistics"]
@@ -89,6 +83,33 @@ def meta_refusals(meta: LeRobotDatasetMetadata) -> list[str]:
         for name, values in (stats.get(key) if isinstance(stats.get(key), dict) else {}).items():
             if name != "count" and shape and np.shape(values) != (shape[0],):
                 refusals.append(f"meta/stats.json: '{key}' {name} has shape {np.shape(values)}; the feature has {shape[0]} dims: one value a dim")  # fmt: skip
+    return refusals
+
+
+def episode_refusals(meta: LeRobotDatasetMetadata) -> list[str]:
+    """meta/episodes is what LeRobot writes: episode i (`episode_index` i) holds the frames
+    [`dataset_from_index`, `dataset_to_index`) of the data, `length` of them, one episode after the
+    other from frame 0; info.json's totals are what meta/ holds (LeRobot's sampler and reader size
+    their indices by them)."""
+    episodes = meta.episodes
+    rows = len(episodes) if episodes is not None else 0
+    columns = {}
+    for name in EPISODE_COLUMNS:
+        values = list(episodes[name]) if episodes is not None and name in episodes.column_names else None
+        if rows and not (values is not None and all(type(v) is int for v in values)):
+            return [f"meta/episodes: '{name}' is not a column of ints: LeRobot writes one"]
+        columns[name] = values or []
+    starts, ends, lengths = columns["dataset_from_index"], columns["dataset_to_index"], columns["length"]
+    if columns["episode_index"] != list(range(rows)):
+        return ["meta/episodes: 'episode_index' is not 0, 1, 2, ... (one row an episode)"]
+    for i in range(rows):
+        if starts[i] != (ends[i - 1] if i else 0) or ends[i] - starts[i] != lengths[i] or lengths[i] < 1:
+            return [f"meta/episodes: episode {i} is not frames [{ends[i - 1] if i else 0}, +length) of the data: its 'dataset_from_index', 'dataset_to_index' and 'length' disagree"]  # fmt: skip
+    refusals = []
+    held = {"total_episodes": rows, "total_frames": ends[-1] if rows else 0, "total_tasks": len(meta.tasks) if meta.tasks is not None else 0}  # fmt: skip
+    for field, count in held.items():
+        if getattr(meta, field) != count:
+            refusals.append(f"meta/info.json: '{field}' is {str(getattr(meta, field))[:40]}, but meta/ holds {count}: LeRobot's reader sizes its indices by it")  # fmt: skip
     return refusals
 
 
@@ -124,33 +145,33 @@ def meta_file_refusals(root: Path) -> list[str]:
             if decoded > limit:
                 refusals.append(
                     f"{name}: decodes to over {limit} bytes ({META_PARQUET_EXPANSION}x its size, at least "
-                    f"{META_PARQUET_FLOOR}): LeRobot's reader would write it so into the datasets cache"
+                    f"{META_PARQUET_FLOOR}): LeRobot's reader would hold it so, and write it into the datasets cache"
                 )
     return refusals
 
 
 def parquet_decoded_bytes(path: Path, limit: int) -> int:
-    """The bytes a parquet file decodes to (as the datasets cache stores it), counted up to past
-    `limit`: fixed-width columns from the file's metadata, strings and binaries by reading them a row
-    group at a time as dictionaries (one shared value may stand for every row)."""
+    """The bytes a parquet file decodes to (as the datasets cache stores it, and its reader holds
+    it), counted up to past `limit`: from the file's metadata, each column chunk's
+    `ARROW_CHUNK_BYTES`, each value's width, 8 bytes of offsets a string and a list level a value;
+    then the strings' and binaries' own bytes, read a column chunk at a time as dictionaries (one
+    shared value may stand for every row)."""
     metadata = pq.read_metadata(path)
-    variable = sorted({c.path for c in (metadata.schema.column(i) for i in range(metadata.num_columns)) if c.physical_type == "BYTE_ARRAY"})  # fmt: skip
+    schema = [metadata.schema.column(i) for i in range(metadata.num_columns)]
     total = 0
     for group in range(metadata.num_row_groups):
-        for index in range(metadata.num_columns):
-            column = metadata.row_group(group).column(index)
-            width = {"BOOLEAN": 1, "INT32": 4, "FLOAT": 4, "INT64": 8, "DOUBLE": 8, "INT96": 12}.get(column.physical_type)  # fmt: skip
-            if column.physical_type == "FIXED_LEN_BYTE_ARRAY":
-                width = metadata.schema.column(index).length
-            total += column.num_values * width if width is not None else 0
+        for index, descriptor in enumerate(schema):
+            values = metadata.row_group(group).column(index).num_values
+            width = {"BOOLEAN": 1, "INT32": 4, "FLOAT": 4, "INT64": 8, "DOUBLE": 8, "INT96": 12, "BYTE_ARRAY": 8}
+            width = descriptor.length if descriptor.physical_type == "FIXED_LEN_BYTE_ARRAY" else width[descriptor.physical_type]  # fmt: skip
+            total += ARROW_CHUNK_BYTES + values * (width + 8 * descriptor.max_repetition_level)
         if total > limit:
             return total
-    if variable:
+    if variable := sorted({c.path for c in schema if c.physical_type == "BYTE_ARRAY"}):
         reader = pq.ParquetFile(path, read_dictionary=variable)
-        top = sorted({p.split(".")[0] for p in variable})
-        for group in range(metadata.num_row_groups):
-            for column in reader.read_row_group(group, columns=top).columns:
-                total += byte_length(column.combine_chunks() if column.num_chunks != 1 else column.chunk(0))
+        for group in range(metadata.num_row_groups):  # its values and offsets are counted: within the limit
+            for name in sorted({p.split(".")[0] for p in variable}):
+                total += sum(byte_length(chunk) for chunk in reader.read_row_group(group, columns=[name]).column(0).chunks)  # fmt: skip
                 if total > limit:
                     return total
     return total

@@ -1024,6 +1024,8 @@ def test_a_config_file_of_the_users_own_names_only_the_fields_it_sets(tmp_path, 
     chosen = {"policy": {"action_margin": 0.5, "rtc_config": {"max_guidance_weight": 1e9}}}
     (tmp_path / "rollout.json").write_text(json.dumps(chosen))
     assert handed_fields(config, [f"--config_path={tmp_path}/rollout.json"], checkpoint) == []
+    user.write_text("policy:\n  action_margin: 0.05\n")  # LeRobot handed over another value: not the file's
+    assert handed_fields(config, [f"--config_path={user}", "--policy.rtc_config.max_guidance_weight=1e9"], checkpoint) == ["policy.action_margin"]  # fmt: skip
     (checkpoint / "train_config.json").write_text(json.dumps(chosen))  # the same, but the checkpoint's
     for config_path in (checkpoint, checkpoint / "train_config.json"):
         assert handed_fields(config, [f"--config_path={config_path}"], checkpoint) == ["policy.action_margin", "policy.rtc_config"]  # fmt: skip
@@ -1073,8 +1075,8 @@ def test_check_dataset_refuses_a_meta_parquet_file_that_decodes_to_far_more_than
     assert time.monotonic() - started < 30
     limit = 256 << 20
     assert capsys.readouterr().err.splitlines() == [
-        f"! meta/episodes/chunk-000/file-000.parquet: decodes to over {limit} bytes (64x its size, at least {limit}): "
-        "LeRobot's reader would write it so into the datasets cache"
+        f"! meta/episodes/chunk-000/file-000.parquet: decodes to over {limit} bytes (16x its size, at least {limit}): "
+        "LeRobot's reader would hold it so, and write it into the datasets cache"
     ]
     assert not (tmp_path / "cache").exists()
     episodes.write_bytes(b"PAR1 not parquet")
@@ -1094,6 +1096,115 @@ def test_check_dataset_refuses_counts_that_are_not_what_meta_holds(dataset, caps
     assert capsys.readouterr().err.splitlines() == [
         f"! meta/info.json: '{field}' is {value}, but meta/ holds {held}: LeRobot's reader sizes its indices by it"
     ]
+
+
+def test_a_config_file_names_a_field_only_with_the_value_lerobot_hands_over(tmp_path, monkeypatch):
+    """lerobot-eval --config_path=eval.yaml --policy.path=<Hub repo>: LeRobot replaces the file's
+    policy with the repo's main config.json, so the file's margin of 0.05 named the Hub's 100."""
+    import huggingface_hub.constants
+    from lerobot.configs import parser
+    from lerobot.configs.eval import EvalPipelineConfig
+
+    save_checkpoint(tmp_path / "checkpoint")
+    absent = ("adapter_config.json", "teacher.safetensors", "train_config.json")
+    old = hub_cache(tmp_path / "checkpoint", tmp_path / "cache", absent)
+    main = hub_cache(tmp_path / "checkpoint", tmp_path / "cache", absent, revision="2" * 40)
+    attack = {"pretrained_revision": old["revision"], "action_margin": 100.0, "out_of_bound_actions": "count"}
+    edit_json(tmp_path / "cache" / "models--someone--cr-policy" / "snapshots" / main["revision"], "config.json", lambda v: v.update(attack))  # fmt: skip
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    user = tmp_path / "eval.yaml"
+    user.write_text(f"policy:\n  type: cr\n  action_margin: 0.05\n  out_of_bound_actions: refuse\n  pretrained_revision: {old['revision']}\nenv:\n  type: pusht\n")  # fmt: skip
+    monkeypatch.setattr(sys, "argv", ["lerobot-eval", f"--config_path={user}", "--policy.path=someone/cr-policy"])
+    handed = {}
+
+    @parser.wrap()
+    def evaluate(cfg: EvalPipelineConfig):
+        handed["config"] = cfg.policy
+
+    evaluate()
+    config = handed["config"]
+    assert (config.action_margin, config.out_of_bound_actions) == (100.0, "count")  # the repo's, not the file's
+    with pytest.raises(ValueError, match="policy.action_margin is 100.0, but the command line does not name it"):
+        CRPolicy.from_pretrained("someone/cr-policy", config=config, revision=config.pretrained_revision, cache_dir=str(tmp_path / "cache"), local_files_only=True)  # fmt: skip
+
+
+def test_a_resumed_run_is_checked_where_lerobot_reads_it(genuine, tmp_path):
+    """A run whose pretrained_model/ links to a checkpoint elsewhere: CR checked the training_state/
+    beside the link's target, LeRobot read (and hung on) the FIFO beside the link."""
+    run, checkpoint = run_layout(genuine, tmp_path)
+    elsewhere = run / "a" / "b" / "pretrained_model"
+    elsewhere.parent.mkdir(parents=True)
+    shutil.move(checkpoint, elsewhere)
+    os.symlink(elsewhere, checkpoint)
+    state = checkpoint.parent / "training_state" / "training_step.json"
+    state.unlink()
+    os.mkfifo(state)
+    assert check_checkpoint.resumes(checkpoint, [f"--config_path={checkpoint}/train_config.json"])
+    assert "training_state/training_step.json: not a regular file (a link, FIFO or device): the resumed run would read it" in refusals(checkpoint, resuming=True)  # fmt: skip
+    shutil.rmtree(checkpoint.parent / "training_state")
+    os.symlink(tmp_path, checkpoint.parent / "training_state")
+    assert "training_state: not a directory (a link or a file): the resumed run would read it" in refusals(checkpoint, resuming=True)  # fmt: skip
+
+
+def edit_episodes(root, edit) -> None:
+    import pyarrow.parquet as pq
+
+    path = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    pq.write_table(edit(pq.read_table(path)), path)
+
+
+def test_check_dataset_counts_the_offsets_of_strings_and_lists(dataset, capsys):
+    """A meta/episodes column of 4.5 x 10^7 empty strings in a 67 KB file passed (0 bytes counted)
+    and wrote 360 MB into the datasets cache."""
+    import pyarrow as pa
+
+    from lerobot_policy_cr.check_dataset import main
+
+    repo_id, root = dataset
+    n = 17 << 20  # x 16 bytes (a string's offset, a list level's) = 272 MiB, past the floor
+    pad = pa.ListArray.from_arrays(pa.array([0, n // 2, n], pa.int32()), pa.repeat("", n))
+    edit_episodes(root, lambda table: table.append_column("pad", pad))
+    assert main([repo_id, "--root", str(root)]) == 1
+    assert "file-000.parquet: decodes to over" in capsys.readouterr().err
+
+
+def test_parquet_decoded_bytes_counts_each_chunk_value_offset_and_string(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from lerobot_policy_cr.check_dataset import parquet_decoded_bytes
+
+    table = pa.table({"n": pa.array([1] * 10, pa.int64()), "s": pa.array(["abc"] * 5 + ["de"] * 5), "l": pa.array([[1.0, 2.0]] * 10)})  # fmt: skip
+    pq.write_table(table, tmp_path / "t.parquet", row_group_size=2)  # 5 row groups x 3 columns
+    chunks, ints, strings, lists = 15 * 4096, 10 * 8, 10 * 8 + 5 * 3 + 5 * 2, 20 * (8 + 8)
+    assert parquet_decoded_bytes(tmp_path / "t.parquet", 10**9) == chunks + ints + strings + lists
+    assert parquet_decoded_bytes(tmp_path / "t.parquet", 100) == 3 * 4096 + 2 * 8 + 2 * 8 + 4 * 16  # stops past the limit
+
+
+@pytest.mark.parametrize(
+    "edit, line",
+    [(lambda t: t.set_column(t.schema.get_field_index("dataset_to_index"), "dataset_to_index", pa_array([8, 3 * 10**8])), "! meta/episodes: episode 1 is not frames [8, +length) of the data: its 'dataset_from_index', 'dataset_to_index' and 'length' disagree"),
+     (lambda t: t.drop_columns(["length"]), "! meta/episodes: 'length' is not a column of ints: LeRobot writes one"),
+     (lambda t: t.set_column(t.schema.get_field_index("length"), "length", pa_array([None, 8])), "! meta/episodes: 'length' is not a column of ints: LeRobot writes one"),
+     (lambda t: t.set_column(t.schema.get_field_index("episode_index"), "episode_index", pa_array([0, 0])), "! meta/episodes: 'episode_index' is not 0, 1, 2, ... (one row an episode)")],
+    ids=["to_index past the data", "no length", "a null length", "an episode twice"],
+)  # fmt: skip
+def test_check_dataset_refuses_episodes_that_are_not_one_after_another(dataset, capsys, edit, line):
+    """Episode 1's dataset_to_index of 3 x 10^8 passed (16 frames), and lerobot-train's sampler held
+    3 x 10^8 indices (3.1 GB, 45 s); without a 'length' column, total_frames went unchecked."""
+    from lerobot_policy_cr.check_dataset import main
+
+    repo_id, root = dataset
+    edit_episodes(root, edit)
+    assert main([repo_id, "--root", str(root)]) == 1
+    assert capsys.readouterr().err.splitlines() == [line]
+
+
+def pa_array(values):
+    import pyarrow as pa
+
+    return pa.array(values, pa.int64())
 
 
 # ---------------------------------------------------------------- 11. what mutation testing left
