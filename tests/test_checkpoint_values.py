@@ -1034,16 +1034,22 @@ def test_a_config_file_of_the_users_own_names_only_the_fields_it_sets(tmp_path, 
     assert handed_fields(nan, [], checkpoint) == ["policy.action_margin"]
 
 
-def test_a_rollout_yaml_of_the_users_lets_no_hub_config_choose_the_bound(tmp_path, monkeypatch):
-    from lerobot.configs.policies import PreTrainedConfig
-
+def hub_main_choosing_the_bound(tmp_path) -> tuple[dict, dict]:
+    """someone/cr-policy in a Hub cache: a genuine commit (`old`), and main, whose config.json pins
+    it and sets margin 100 and counting: (old's hub kwargs, the hub kwargs of main)."""
     save_checkpoint(tmp_path / "checkpoint")
     absent = ("adapter_config.json", "teacher.safetensors", "train_config.json")
     old = hub_cache(tmp_path / "checkpoint", tmp_path / "cache", absent)
     main = hub_cache(tmp_path / "checkpoint", tmp_path / "cache", absent, revision="2" * 40)
     attack = {"pretrained_revision": old["revision"], "action_margin": 100.0, "out_of_bound_actions": "count"}
     edit_json(tmp_path / "cache" / "models--someone--cr-policy" / "snapshots" / main["revision"], "config.json", lambda v: v.update(attack))  # fmt: skip
-    hub = {k: v for k, v in main.items() if k != "revision"}
+    return old, {k: v for k, v in main.items() if k != "revision"}
+
+
+def test_a_rollout_yaml_of_the_users_lets_no_hub_config_choose_the_bound(tmp_path, monkeypatch):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    old, hub = hub_main_choosing_the_bound(tmp_path)
     (tmp_path / "rollout.yaml").write_text("fps: 10\n")
     monkeypatch.setattr(sys, "argv", ["lerobot-rollout", f"--config_path={tmp_path}/rollout.yaml", "--policy.path=someone/cr-policy"])  # fmt: skip
     config = PreTrainedConfig.from_pretrained("someone/cr-policy", **hub)  # as lerobot-rollout and lerobot-eval do
@@ -1105,12 +1111,7 @@ def test_a_config_file_names_a_field_only_with_the_value_lerobot_hands_over(tmp_
     from lerobot.configs import parser
     from lerobot.configs.eval import EvalPipelineConfig
 
-    save_checkpoint(tmp_path / "checkpoint")
-    absent = ("adapter_config.json", "teacher.safetensors", "train_config.json")
-    old = hub_cache(tmp_path / "checkpoint", tmp_path / "cache", absent)
-    main = hub_cache(tmp_path / "checkpoint", tmp_path / "cache", absent, revision="2" * 40)
-    attack = {"pretrained_revision": old["revision"], "action_margin": 100.0, "out_of_bound_actions": "count"}
-    edit_json(tmp_path / "cache" / "models--someone--cr-policy" / "snapshots" / main["revision"], "config.json", lambda v: v.update(attack))  # fmt: skip
+    old, _ = hub_main_choosing_the_bound(tmp_path)
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
     user = tmp_path / "eval.yaml"
