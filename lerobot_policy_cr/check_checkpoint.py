@@ -30,8 +30,8 @@ One rule: a checkpoint passes when it is what CR writes.
   expression but CR's default targets, and the rank its weights hold.
 - train_config.json's policy is config.json's (a latent-codes file aside) and, when the run is
   resumed (`--config_path` names it: `resumes`), its output_dir is the run that holds the
-  checkpoint, its training_state/ holds regular files, and it adds no adapter the checkpoint does
-  not hold.
+  checkpoint, its training_state/ holds regular files of bounded size, and it adds no adapter the
+  checkpoint does not hold.
 - A config handed to the policy with the checkpoint (LeRobot's CLIs read config.json at the Hub's
   main revision and load the checkpoint at `pretrained_revision`; a resumed run hands over its
   train_config.json's policy) sets no run-time field, to the leaf, that the command line does not
@@ -67,6 +67,7 @@ PREPROCESSOR_FILE = "policy_preprocessor.json"
 POSTPROCESSOR_FILE = "policy_postprocessor.json"
 PROCESSOR_FILES = (PREPROCESSOR_FILE, POSTPROCESSOR_FILE)
 MAX_FILE_BYTES = 1 << 20  # a JSON file or a statistics file: CR's are a few KB
+TRAINING_STATE_PER_WEIGHT = 4  # a resumed run's optimizer state: Adam's two float32 moments of bfloat16 weights
 POLICY_TYPES = {"cr": CRConfig, "pi05": PI05Config}
 RENAME_STEP = "rename_observations_processor"
 STATISTICS = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
@@ -141,9 +142,10 @@ def command_line_arg(name: str, args: list[str] | None = None) -> str | None:
     return None
 
 
-def config_file_arg(args: list[str]) -> Path | None:
-    """The file `--config_path` names, as LeRobot's CLIs read it (`parser.wrap`: the first; a
-    directory stands for the train_config.json in it); None for no local file."""
+def config_file_arg(args: list[str] | None) -> Path | None:
+    """The file `--config_path` names in `args` (default sys.argv's), as LeRobot's CLIs read it
+    (`parser.wrap`: the first; a directory stands for the train_config.json in it); None for no
+    local file."""
     if not (value := parser.parse_arg("config_path", args)) or not os.path.exists(value):
         return None
     return Path(value) / TRAIN_CONFIG_FILE if os.path.isdir(value) else Path(value)
@@ -153,7 +155,6 @@ def resumes(checkpoint, args: list[str] | None = None) -> bool:
     """Whether the command line `args` (default sys.argv's) resumes the run that holds `checkpoint`:
     lerobot-train resumes the checkpoint whose train_config.json `--config_path` names, whether
     `--resume` or the file itself (`"resume": true`) asked for it."""
-    args = sys.argv[1:] if args is None else args
     file = config_file_arg(args)
     return file is not None and os.path.isdir(checkpoint) and file.resolve().parent == Path(checkpoint).resolve()
 
@@ -179,7 +180,7 @@ def dotted_leaves(value, path: str) -> dict[str, object]:
         value = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
     if not isinstance(value, dict) or not value:
         return {path: value}
-    return {leaf: v for key, item in value.items() for leaf, v in dotted_leaves(item, f"{path}.{key}".lstrip(".")).items()}  # fmt: skip
+    return {leaf: v for key, item in value.items() for leaf, v in dotted_leaves(item, f"{path}.{key}" if path else key).items()}  # fmt: skip
 
 
 def handed_config_refusals(config, checkpoint, args: list[str] | None = None) -> list[str]:
@@ -459,15 +460,18 @@ def train_config_refusals(value, config_value, checkpoint_dir: str, resuming: bo
     if resuming:
         if value.get("peft") is not None and not os.path.lexists(Path(checkpoint_dir) / ADAPTER_CONFIG_FILE):
             refusals.append(f"{name}: 'peft' adds an adapter the checkpoint does not hold: a resumed run trains what it saved")  # fmt: skip
-        checkpoint = Path(os.path.abspath(checkpoint_dir))  # as LeRobot reads the run: beside the path named
+        checkpoint = Path(checkpoint_dir).absolute()  # as LeRobot reads the run: beside the path named
         state = checkpoint.parent / "training_state"
         if state.is_symlink() or os.path.lexists(state) and not state.is_dir():
             refusals.append("training_state: not a directory (a link or a file): the resumed run would read it")
+        weights = sum(f.stat().st_size for f in checkpoint.glob("*.safetensors"))
         for entry in sorted(state.iterdir()) if state.is_dir() and not state.is_symlink() else []:
-            if not entry.is_symlink() and entry.is_file():
-                continue
-            refusals.append(f"training_state/{entry.name[:80]}: not a regular file (a link, FIFO or device): the resumed run would read it")  # fmt: skip
-        run = checkpoint.parents[2].resolve()
+            limit = MAX_FILE_BYTES if entry.suffix == ".json" else MAX_FILE_BYTES + TRAINING_STATE_PER_WEIGHT * weights
+            if entry.is_symlink() or not entry.is_file():
+                refusals.append(f"training_state/{entry.name[:80]}: not a regular file (a link, FIFO or device): the resumed run would read it")  # fmt: skip
+            elif entry.stat().st_size > limit:
+                refusals.append(f"training_state/{entry.name[:80]}: over {limit} bytes: a run's JSON state is a few KB, its optimizer state within {TRAINING_STATE_PER_WEIGHT}x its weights")  # fmt: skip
+        run = Path(os.path.abspath(checkpoint)).parents[2].resolve()
         output_dir = value.get("output_dir")
         if not isinstance(output_dir, str) or Path(output_dir).resolve() != run:
             refusals.append(

@@ -153,9 +153,9 @@ def meta_file_refusals(root: Path) -> list[str]:
 def parquet_decoded_bytes(path: Path, limit: int) -> int:
     """The bytes a parquet file decodes to (as the datasets cache stores it, and its reader holds
     it), counted up to past `limit`: from the file's metadata, each column chunk's
-    `ARROW_CHUNK_BYTES`, each value's width, 8 bytes of offsets a string and a list level a value;
-    then the strings' and binaries' own bytes, read a column chunk at a time as dictionaries (one
-    shared value may stand for every row)."""
+    `ARROW_CHUNK_BYTES`, each value's width, 8 bytes of offsets a string and a list level a value,
+    a string column's pages decompressed; then the strings' and binaries' own bytes, read a column
+    chunk at a time as dictionaries (one shared value may stand for every row)."""
     metadata = pq.read_metadata(path)
     schema = [metadata.schema.column(i) for i in range(metadata.num_columns)]
     total = 0
@@ -165,6 +165,8 @@ def parquet_decoded_bytes(path: Path, limit: int) -> int:
             width = {"BOOLEAN": 1, "INT32": 4, "FLOAT": 4, "INT64": 8, "DOUBLE": 8, "INT96": 12, "BYTE_ARRAY": 8}
             width = descriptor.length if descriptor.physical_type == "FIXED_LEN_BYTE_ARRAY" else width[descriptor.physical_type]  # fmt: skip
             total += ARROW_CHUNK_BYTES + values * (width + 8 * descriptor.max_repetition_level)
+            if descriptor.physical_type == "BYTE_ARRAY":  # what reading it holds: its pages, decompressed
+                total += metadata.row_group(group).column(index).total_uncompressed_size
         if total > limit:
             return total
     if variable := sorted({c.path for c in schema if c.physical_type == "BYTE_ARRAY"}):

@@ -1178,9 +1178,33 @@ def test_parquet_decoded_bytes_counts_each_chunk_value_offset_and_string(tmp_pat
 
     table = pa.table({"n": pa.array([1] * 10, pa.int64()), "s": pa.array(["abc"] * 5 + ["de"] * 5), "l": pa.array([[1.0, 2.0]] * 10)})  # fmt: skip
     pq.write_table(table, tmp_path / "t.parquet", row_group_size=2)  # 5 row groups x 3 columns
-    chunks, ints, strings, lists = 15 * 4096, 10 * 8, 10 * 8 + 5 * 3 + 5 * 2, 20 * (8 + 8)
+    metadata = pq.read_metadata(tmp_path / "t.parquet")
+    pages = [metadata.row_group(g).column(1).total_uncompressed_size for g in range(5)]  # the strings', decompressed
+    chunks, ints, strings, lists = 15 * 4096, 10 * 8, 10 * 8 + 5 * 3 + 5 * 2 + sum(pages), 20 * (8 + 8)
     assert parquet_decoded_bytes(tmp_path / "t.parquet", 10**9) == chunks + ints + strings + lists
-    assert parquet_decoded_bytes(tmp_path / "t.parquet", 100) == 3 * 4096 + 2 * 8 + 2 * 8 + 4 * 16  # stops past the limit
+    assert parquet_decoded_bytes(tmp_path / "t.parquet", 100) == 3 * 4096 + 2 * 8 + 2 * 8 + pages[0] + 4 * 16  # stops past the limit  # fmt: skip
+
+
+def test_check_dataset_refuses_a_string_column_before_it_decompresses_it(dataset, capsys, monkeypatch):
+    """A 77 KB meta/episodes file with a 600 MB plain zstd binary value took the count past 3 GB."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from lerobot_policy_cr import check_dataset
+    from lerobot_policy_cr.check_dataset import main, parquet_decoded_bytes
+
+    repo_id, root = dataset
+    path = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    table = pq.read_table(path)
+    table = table.append_column("pad", pa.array([b"\0" * (300 << 20), b""], pa.binary()))
+    pq.write_table(table, path, compression="zstd", use_dictionary=False)
+    del table
+    assert path.stat().st_size < 1 << 20
+    with monkeypatch.context() as patched:
+        patched.setattr(check_dataset.pq, "ParquetFile", lambda *a, **k: pytest.fail("decompressed a column to count it"))  # fmt: skip
+        assert parquet_decoded_bytes(path, 256 << 20) > 256 << 20  # from the file's metadata alone
+    assert main([repo_id, "--root", str(root)]) == 1
+    assert "file-000.parquet: decodes to over" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
@@ -1206,6 +1230,22 @@ def pa_array(values):
     import pyarrow as pa
 
     return pa.array(values, pa.int64())
+
+
+def test_a_resumed_runs_state_files_are_of_bounded_size(genuine, tmp_path):
+    """A 150 MB training_state/training_step.json passed, and LeRobot's read of it ran out of memory."""
+    run, checkpoint = run_layout(genuine, tmp_path)
+    state = checkpoint.parent / "training_state"
+    weights = sum(f.stat().st_size for f in checkpoint.glob("*.safetensors"))
+    (state / "training_step.json").write_text(" " * (1 << 20))
+    (state / "optimizer_state.safetensors").write_bytes(b"\0" * ((1 << 20) + 4 * weights))
+    assert refusals(checkpoint, resuming=True) == []
+    (state / "training_step.json").write_text(" " * ((1 << 20) + 1))
+    (state / "optimizer_state.safetensors").write_bytes(b"\0" * ((1 << 20) + 4 * weights + 1))
+    assert refusals(checkpoint, resuming=True) == [
+        f"training_state/optimizer_state.safetensors: over {(1 << 20) + 4 * weights} bytes: a run's JSON state is a few KB, its optimizer state within 4x its weights",  # fmt: skip
+        f"training_state/training_step.json: over {1 << 20} bytes: a run's JSON state is a few KB, its optimizer state within 4x its weights",  # fmt: skip
+    ]
 
 
 # ---------------------------------------------------------------- 11. what mutation testing left
@@ -1255,3 +1295,12 @@ def test_an_untrusted_tokenizer_is_refused_word_for_word(genuine, tmp_path):
         "files would run on every call unchecked; to trust it, pass --policy.tokenizer_name=<the same> "
         "(python -m lerobot_policy_cr.check_checkpoint: --tokenizer_name=<the same>)"
     ]
+
+
+def test_the_command_line_is_read_from_its_first_argument(genuine, tmp_path, monkeypatch):
+    run, checkpoint = run_layout(genuine, tmp_path)
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", f"--config_path={checkpoint}", "--policy.tokenizer_name=t"])
+    assert check_checkpoint.resumes(checkpoint)
+    monkeypatch.setattr(sys, "argv", ["lerobot-eval", "--policy.tokenizer_name=t", f"--config_path={checkpoint}"])
+    assert check_checkpoint.command_line_arg("policy.tokenizer_name") == "t"
+    assert check_checkpoint.dotted_leaves({"Xa": {"b": 1}, "c": {}}, "") == {"Xa.b": 1, "c": {}}
