@@ -1242,8 +1242,10 @@ def test_a_resumed_runs_state_files_are_of_bounded_size(genuine, tmp_path):
     assert refusals(checkpoint, resuming=True) == []
     (state / "training_step.json").write_text(" " * ((1 << 20) + 1))
     (state / "optimizer_state.safetensors").write_bytes(b"\0" * ((1 << 20) + 4 * weights + 1))
+    (state / ("s" * 200 + ".json")).write_text(" " * ((1 << 20) + 1))
     assert refusals(checkpoint, resuming=True) == [
         f"training_state/optimizer_state.safetensors: over {(1 << 20) + 4 * weights} bytes: a run's JSON state is a few KB, its optimizer state within 4x its weights",  # fmt: skip
+        f"training_state/{'s' * 80}: over {1 << 20} bytes: a run's JSON state is a few KB, its optimizer state within 4x its weights",  # fmt: skip
         f"training_state/training_step.json: over {1 << 20} bytes: a run's JSON state is a few KB, its optimizer state within 4x its weights",  # fmt: skip
     ]
 
@@ -1304,3 +1306,35 @@ def test_the_command_line_is_read_from_its_first_argument(genuine, tmp_path, mon
     monkeypatch.setattr(sys, "argv", ["lerobot-eval", "--policy.tokenizer_name=t", f"--config_path={checkpoint}"])
     assert check_checkpoint.command_line_arg("policy.tokenizer_name") == "t"
     assert check_checkpoint.dotted_leaves({"Xa": {"b": 1}, "c": {}}, "") == {"Xa.b": 1, "c": {}}
+
+
+def test_a_config_file_names_what_it_sets_in_each_of_its_forms(tmp_path):
+    """YAML (.yaml, .yml) or JSON (read as JSON: YAML would read 2e-05 as a string), a directory
+    without a train_config.json or a file that is not a dict names nothing; default-None fields
+    named with their value; a refusal shows the leaf's value, or the whole value when it is made."""
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+    checkpoint = tmp_path / "checkpoint"
+    checkpoint.mkdir()
+    config = tiny_config(action_margin=2e-05, latent_codes_file="codes.jsonl", pretrained_revision="a" * 40)
+    all_three = ["policy.latent_codes_file", "policy.action_margin", "policy.pretrained_revision"]
+    assert handed_fields(config, [], checkpoint) == all_three
+    (tmp_path / "run.json").write_text(json.dumps({"policy": {"action_margin": 2e-05, "latent_codes_file": "codes.jsonl", "pretrained_revision": "a" * 40}}))  # fmt: skip
+    assert handed_fields(config, [f"--config_path={tmp_path}/run.json"], checkpoint) == []
+    (tmp_path / "run.yml").write_text("policy:\n  latent_codes_file: codes.jsonl\n  pretrained_revision: " + "a" * 40 + "\n")
+    assert handed_fields(config, [f"--config_path={tmp_path}/run.yml"], checkpoint) == ["policy.action_margin"]
+    (tmp_path / "list.json").write_text("[1]")
+    (tmp_path / "empty").mkdir()
+    for other in ("list.json", "empty"):
+        assert handed_fields(config, [f"--config_path={tmp_path}/{other}"], checkpoint) == all_three, other
+    for value, default_like in (("", "latent_codes_file"), (0.0, "action_margin")):  # each its type's own default
+        assert handed_fields(tiny_config(**{default_like: value}), [], checkpoint) == [f"policy.{default_like}"]
+    made = tiny_config(rtc_config=RTCConfig(max_guidance_weight=3.0))
+    assert check_checkpoint.handed_config_refusals(made, str(checkpoint), []) == [
+        f"policy.rtc_config is {repr(made.rtc_config)[:100]}, but the command line does not name it: how a run acts is "
+        "the command line's (--policy.rtc_config=...), never a checkpoint's config.json"
+    ]
+    assert check_checkpoint.handed_config_refusals(made, str(checkpoint), ["--policy.rtc_config.enabled=true"]) == [
+        "policy.rtc_config.max_guidance_weight is 3.0, but the command line does not name it: how a run acts is "
+        "the command line's (--policy.rtc_config.max_guidance_weight=...), never a checkpoint's config.json"
+    ]
