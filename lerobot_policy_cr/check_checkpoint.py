@@ -204,12 +204,11 @@ def handed_config_refusals(config, checkpoint, args: list[str] | None = None) ->
         value = getattr(config, field)
         if value == default:
             continue
-        leaves = dotted_leaves(value, field)
-        if (default is None or value is None) and not any(n.startswith(f"{field}.") for n in (*flags, *file)):
-            differ = [field] if not is_named(field, value) else []  # the field itself is chosen
-        else:  # a dataclass made by naming a leaf: its other leaves at the dataclass's own defaults
-            baseline = dotted_leaves(type(value)() if default is None and dataclasses.is_dataclass(value) else default, field)
-            differ = [p for p in leaves | baseline if leaves.get(p, ...) != baseline.get(p, ...) and not is_named(p, leaves.get(p, ...))]  # fmt: skip
+        made = default is None and dataclasses.is_dataclass(value)  # its leaves against the dataclass's defaults
+        leaves, baseline = dotted_leaves(value, field), dotted_leaves(type(value)() if made else default, field)
+        differ = [path for path, leaf in leaves.items() if leaf != baseline.get(path) and not is_named(path, leaf)]
+        if made and not any(n == field or n.startswith(f"{field}.") for n in (*flags, *file)):
+            differ = [field]  # the dataclass itself is chosen: nothing names it or a leaf of it
         refusals += [
             f"policy.{path} is {repr(leaves.get(path, value))[:100]}, but the command line does "
             f"not name it: how a run acts is the command line's (--policy.{path}=...), never a checkpoint's config.json"
